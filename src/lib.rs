@@ -1,0 +1,1 @@
+//! octorm: object-centric model-based reinforcement learning (OC-STORM) in Rust.
