@@ -1,0 +1,92 @@
+//! Command-line parsing and the top level: `main` → [`run`] → one command, with errors printed
+//! once, as a readable chain.
+
+use crate::commands;
+use crate::config::ConfigError;
+use crate::device::DeviceChoice;
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Object-centric model-based reinforcement learning (OC-STORM).
+#[derive(Debug, Parser)]
+#[command(name = "octorm", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the configured environment with random actions: action set, frame size, speed and
+    /// a digest of every observation (to compare runs across machines).
+    Env(EnvArgs),
+    /// List the compute backends built into this binary and check that one works.
+    Devices(DevicesArgs),
+}
+
+/// The config file and its overrides, shared by every command that reads a config.
+#[derive(Debug, Args)]
+pub struct ConfigArgs {
+    /// Config file: a path, or a shipped config such as `atari/pong.toml`.
+    #[arg(long, short, value_name = "FILE")]
+    pub config: String,
+    /// Override a config value, e.g. `--set train.seed=3` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub overrides: Vec<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct EnvArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Agent steps to run.
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    /// Seed for the environment and the random actions.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write the observations as an animated GIF.
+    #[arg(long, value_name = "FILE")]
+    pub gif: Option<PathBuf>,
+    /// Write the last observation as a PNG, with its 64x64 visual input beside it.
+    #[arg(long, value_name = "FILE")]
+    pub png: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct DevicesArgs {
+    /// Device to check: auto, flex, cuda, cuda:N or wgpu.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+/// The process entry point: parses arguments, runs, prints errors, picks the exit code
+/// (0 success, 1 failure, 2 bad usage or bad config).
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("error: {err}");
+            for cause in err.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            if err
+                .chain()
+                .any(|c| c.downcast_ref::<ConfigError>().is_some())
+            {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::Env(args) => commands::env::run(args),
+        Command::Devices(args) => commands::devices::run(args),
+    }
+}

@@ -1,0 +1,35 @@
+//! `octorm devices`: which backends this binary has, and a quick check that one computes.
+
+use crate::cli::DevicesArgs;
+use crate::device::compiled_backends;
+use anyhow::Context;
+use burn::tensor::{Distribution, Tensor};
+use std::process::ExitCode;
+use std::time::Instant;
+
+pub fn run(args: DevicesArgs) -> anyhow::Result<ExitCode> {
+    println!("built-in backends: {}", compiled_backends().join(", "));
+    let choice = args.device.concrete();
+    let device = args
+        .device
+        .open()
+        .with_context(|| format!("cannot open device `{}`", args.device))?;
+    // One warm-up, then a timed 1024^3 matmul: enough to show the device really runs.
+    let n = 1024;
+    let a = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), &device);
+    let b = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), &device);
+    let _: f32 = a.clone().matmul(b.clone()).sum().into_scalar();
+    let start = Instant::now();
+    let s: f32 = a.matmul(b).sum().into_scalar();
+    let secs = start.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        s.is_finite(),
+        "device `{choice}` returned a non-finite result"
+    );
+    println!(
+        "{choice}: ok, {n}x{n}x{n} matmul in {:.1} ms ({:.1} GFLOP/s)",
+        secs * 1e3,
+        2.0 * (n as f64).powi(3) / secs / 1e9
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,339 @@
+//! The TOML schema: one struct per section, every field defaulting to the paper's value
+//! (`shared/reference/SPEC.md`). These are the user-facing settings; model and training code
+//! convert them into their own config types.
+//!
+//! Every struct uses `#[serde(default)]`, so a config file names only what differs from the
+//! paper, and `deny_unknown_fields`, so a misspelt key is an error instead of a silent default.
+
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// A whole run: environment, objects, world model, agent, training, evaluation and logging.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub env: EnvSection,
+    pub objects: ObjectsSection,
+    pub world_model: WorldModelSection,
+    pub agent: AgentSection,
+    pub train: TrainSection,
+    pub eval: EvalSection,
+    pub logging: LoggingSection,
+}
+
+/// Which environment adapter runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvKind {
+    /// The Arcade Learning Environment, Atari 100k protocol (SPEC.md section 1).
+    #[default]
+    Atari,
+}
+
+/// `[env]`: the environment and its protocol.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvSection {
+    pub kind: EnvKind,
+    /// ROM name for Atari, as in the `rom` column of `atari100k.csv` (`pong`, `ms_pacman`, ...).
+    pub game: String,
+    /// Sticky actions: 0 for the OC-STORM ("NoFrameskip-v4") protocol, 0.25 for "v5" (STORM).
+    pub repeat_action_probability: f64,
+    /// Raw emulator frames per agent step.
+    pub frame_skip: u32,
+    /// Upper bound of the uniform 1..=noop_max random no-op frames after each reset (0 = none).
+    pub noop_max: u32,
+    /// Time limit in raw frames; reaching it truncates (never terminates) the episode.
+    pub max_episode_frames: u64,
+    /// Use ALE's 18 legal actions instead of the game's minimal action set.
+    pub full_action_space: bool,
+    /// Side of the square frame the visual module sees (area-filtered from the raw frame).
+    pub image_size: u32,
+}
+
+impl Default for EnvSection {
+    fn default() -> Self {
+        Self {
+            kind: EnvKind::Atari,
+            game: "pong".into(),
+            repeat_action_probability: 0.0,
+            frame_skip: 4,
+            noop_max: 30,
+            max_episode_frames: 108_000,
+            full_action_space: false,
+            image_size: 64,
+        }
+    }
+}
+
+/// Where object features come from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExtractorKind {
+    /// The embedded, model-free extractor prompted by the annotation set.
+    #[default]
+    Builtin,
+    /// No object features (only valid with `world_model.modules = "visual"`).
+    None,
+}
+
+/// `[objects]`: the K tracked objects and how their features are extracted.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObjectsSection {
+    pub extractor: ExtractorKind,
+    /// Object names in id order; K = `names.len()` (`num_objects` in `atari100k.csv`).
+    pub names: Vec<String>,
+    /// Annotation set directory (frames/, masks/, objects.toml), relative to the working directory.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub annotations: Option<PathBuf>,
+}
+
+/// Which input modules the world model uses; all three share one code path.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Modules {
+    /// Object features and pixels (OC-STORM).
+    #[default]
+    Both,
+    /// Object features only.
+    Objects,
+    /// Pixels only (STORM).
+    Visual,
+}
+
+impl Modules {
+    pub fn uses_objects(self) -> bool {
+        matches!(self, Modules::Both | Modules::Objects)
+    }
+    pub fn uses_visual(self) -> bool {
+        matches!(self, Modules::Both | Modules::Visual)
+    }
+}
+
+/// `[world_model]`: categorical VAEs, the spatial-temporal transformer, heads, losses, optimiser.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WorldModelSection {
+    pub modules: Modules,
+    pub object_categoricals: usize,
+    pub object_classes: usize,
+    /// Width of the object encoder/decoder MLPs.
+    pub object_hidden: usize,
+    pub object_encoder_layers: usize,
+    pub object_decoder_layers: usize,
+    pub visual_categoricals: usize,
+    pub visual_classes: usize,
+    /// Channels of the first conv; doubled at each of the stride-2 stages.
+    pub visual_channels: usize,
+    /// Stride-2 conv stages; `env.image_size / 2^visual_stages` is the final feature map side.
+    pub visual_stages: usize,
+    /// Uniform mixture weight of the categorical latents (1% unimix).
+    pub unimix: f64,
+    pub d_model: usize,
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub ffn_hidden: usize,
+    pub dropout: f64,
+    /// Longest sequence the temporal position embedding covers.
+    pub max_seq_len: usize,
+    pub reward_bins: usize,
+    /// Range of the two-hot bins, in symlog space.
+    pub reward_low: f64,
+    pub reward_high: f64,
+    /// KL free bits (nats), applied per object before averaging.
+    pub free_bits: f64,
+    pub reconstruction_weight: f64,
+    pub reward_weight: f64,
+    pub termination_weight: f64,
+    /// The reference's 0.5 (the paper's appendix writes 1).
+    pub dynamics_weight: f64,
+    /// The reference's 0.1 (the paper's appendix writes 0.5).
+    pub representation_weight: f64,
+    pub learning_rate: f64,
+    pub adam_epsilon: f64,
+    /// Global-norm gradient clip.
+    pub grad_clip: f64,
+}
+
+impl Default for WorldModelSection {
+    fn default() -> Self {
+        Self {
+            modules: Modules::Both,
+            object_categoricals: 16,
+            object_classes: 16,
+            object_hidden: 1024,
+            object_encoder_layers: 2,
+            object_decoder_layers: 3,
+            visual_categoricals: 32,
+            visual_classes: 32,
+            visual_channels: 32,
+            visual_stages: 4,
+            unimix: 0.01,
+            d_model: 256,
+            num_layers: 2,
+            num_heads: 4,
+            ffn_hidden: 512,
+            dropout: 0.1,
+            max_seq_len: 64,
+            reward_bins: 255,
+            reward_low: -20.0,
+            reward_high: 20.0,
+            free_bits: 1.0,
+            reconstruction_weight: 1.0,
+            reward_weight: 1.0,
+            termination_weight: 1.0,
+            dynamics_weight: 0.5,
+            representation_weight: 0.1,
+            learning_rate: 1e-4,
+            // PyTorch's default, which the reference's world-model Adam uses (burn's is 1e-5).
+            adam_epsilon: 1e-8,
+            grad_clip: 1000.0,
+        }
+    }
+}
+
+/// `[agent]`: the DreamerV3-style actor-critic (SPEC.md section 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentSection {
+    pub hidden: usize,
+    pub layers: usize,
+    pub critic_bins: usize,
+    pub gamma: f64,
+    pub lambda: f64,
+    pub entropy_coef: f64,
+    pub learning_rate: f64,
+    pub adam_epsilon: f64,
+    pub grad_clip: f64,
+    pub slow_critic_decay: f64,
+    pub return_norm_decay: f64,
+    pub return_percentile_low: f64,
+    pub return_percentile_high: f64,
+}
+
+impl Default for AgentSection {
+    fn default() -> Self {
+        Self {
+            hidden: 512,
+            layers: 3,
+            critic_bins: 255,
+            gamma: 0.985,
+            lambda: 0.95,
+            entropy_coef: 1e-3,
+            learning_rate: 3e-5,
+            adam_epsilon: 1e-5,
+            grad_clip: 100.0,
+            slow_critic_decay: 0.98,
+            return_norm_decay: 0.99,
+            return_percentile_low: 0.05,
+            return_percentile_high: 0.95,
+        }
+    }
+}
+
+/// `[train]`: the schedule (SPEC.md section 5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainSection {
+    /// Environment (agent) steps in the run: the Atari 100k budget.
+    pub total_steps: u64,
+    pub seed: u64,
+    /// World-model gradient steps per environment step.
+    pub train_ratio: f64,
+    /// Random-policy steps before training starts.
+    pub warmup_steps: u64,
+    pub batch_size: usize,
+    pub batch_length: usize,
+    pub imagine_batch_size: usize,
+    pub imagine_context: usize,
+    pub imagine_horizon: usize,
+    /// Real steps of history the world model sees when acting.
+    pub env_context: usize,
+    /// Probability of a uniformly random action while acting.
+    pub epsilon: f64,
+    /// Cap on training episodes, in agent steps (OC-STORM used 5,000).
+    pub max_episode_steps: u64,
+    pub replay_capacity: u64,
+    /// Fraction of each replay batch sampled recency-weighted (the rest uniform).
+    pub recency_fraction: f64,
+    /// Recency weight base: an episode `n` episodes old weighs `recency_base^-n`.
+    pub recency_base: f64,
+    /// Environment steps between checkpoints.
+    pub checkpoint_every: u64,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        Self {
+            total_steps: 100_000,
+            seed: 0,
+            train_ratio: 1.0,
+            warmup_steps: 1024,
+            batch_size: 32,
+            batch_length: 32,
+            imagine_batch_size: 512,
+            imagine_context: 4,
+            imagine_horizon: 16,
+            env_context: 16,
+            epsilon: 0.01,
+            max_episode_steps: 5000,
+            replay_capacity: 100_000,
+            recency_fraction: 0.5,
+            recency_base: 1.25,
+            checkpoint_every: 10_000,
+        }
+    }
+}
+
+/// `[eval]`: scoring a trained agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalSection {
+    pub episodes: u32,
+    pub seed: u64,
+    /// Take the most probable action instead of sampling.
+    pub greedy: bool,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        Self {
+            episodes: 20,
+            seed: 1_000_000,
+            greedy: false,
+        }
+    }
+}
+
+/// How progress is shown.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Progress {
+    /// A progress bar on a terminal, plain log lines otherwise.
+    #[default]
+    Auto,
+    Bar,
+    Plain,
+}
+
+/// `[logging]`: where runs go and how often they report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoggingSection {
+    /// Parent directory of `<name>-<timestamp>/` run directories.
+    pub run_root: PathBuf,
+    /// Environment steps between metric lines.
+    pub log_every: u64,
+    pub progress: Progress,
+}
+
+impl Default for LoggingSection {
+    fn default() -> Self {
+        Self {
+            run_root: PathBuf::from("runs"),
+            log_every: 1000,
+            progress: Progress::Auto,
+        }
+    }
+}

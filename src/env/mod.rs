@@ -1,0 +1,133 @@
+//! Environments: a small [`Env`] trait and its adapters.
+//!
+//! `terminated`, `truncated` and `life_lost` are three different facts and stay separate here;
+//! the replay buffer decides what it stores as a termination (SPEC.md section 1).
+
+pub mod atari;
+mod resize;
+
+pub use resize::AreaResize;
+
+use crate::config::{EnvKind, EnvSection};
+
+/// What an agent may do each step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionSpace {
+    /// One of `n` actions.
+    Discrete(usize),
+    /// `n` independent on/off keys (Hollow Knight's W A S D J K L I).
+    MultiBinary(usize),
+}
+
+impl ActionSpace {
+    /// Number of actions (Discrete) or keys (MultiBinary).
+    pub fn size(&self) -> usize {
+        match *self {
+            ActionSpace::Discrete(n) | ActionSpace::MultiBinary(n) => n,
+        }
+    }
+}
+
+/// One action, matching the environment's [`ActionSpace`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Action {
+    Discrete(usize),
+    /// Bit `i` set = key `i` held down.
+    MultiBinary(u64),
+}
+
+/// An RGB image, row-major, 3 bytes a pixel.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Frame {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl Frame {
+    pub fn new(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![0; width * height * 3],
+        }
+    }
+
+    /// The pixel at `(x, y)` as `[r, g, b]`.
+    pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
+        let i = (y * self.width + x) * 3;
+        [self.data[i], self.data[i + 1], self.data[i + 2]]
+    }
+
+    /// Writes the frame as a PNG.
+    pub fn save_png(&self, path: &std::path::Path) -> image::ImageResult<()> {
+        image::save_buffer(
+            path,
+            &self.data,
+            self.width as u32,
+            self.height as u32,
+            image::ExtendedColorType::Rgb8,
+        )
+    }
+}
+
+/// What an environment shows after a reset or a step.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Observation {
+    /// The full-resolution RGB frame (210x160 for Atari); the object extractor reads this one,
+    /// the visual module a resized copy.
+    pub frame: Frame,
+}
+
+/// The outcome of one agent step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub observation: Observation,
+    /// Reward summed over the step's raw frames.
+    pub reward: f32,
+    /// The game ended (game over).
+    pub terminated: bool,
+    /// The episode was cut by a time limit; never a termination.
+    pub truncated: bool,
+    /// A life was lost on this step; the episode goes on unless `terminated`.
+    pub life_lost: bool,
+}
+
+/// An environment adapter.
+pub trait Env {
+    fn action_space(&self) -> ActionSpace;
+    /// A human-readable name per action (Discrete) or key (MultiBinary).
+    fn action_names(&self) -> Vec<String>;
+    /// `(width, height)` of the full-resolution frame.
+    fn frame_size(&self) -> (usize, usize);
+    /// Starts an episode. `Some(seed)` reseeds the environment (same seed, same episodes);
+    /// `None` continues the current random stream.
+    fn reset(&mut self, seed: Option<u64>) -> Result<Observation, EnvError>;
+    fn step(&mut self, action: &Action) -> Result<Step, EnvError>;
+    /// One line describing the environment and its protocol, for logs.
+    fn describe(&self) -> String;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("unknown Atari game `{0}`")]
+    UnknownGame(String),
+    #[error("cannot write the ROM for `{game}` to {path}")]
+    RomWrite {
+        game: String,
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("action {action:?} does not fit the action space {space:?}")]
+    InvalidAction { action: Action, space: ActionSpace },
+    #[error("step called before reset")]
+    NotReset,
+}
+
+/// Builds the environment a config names.
+pub fn make(config: &EnvSection) -> Result<Box<dyn Env>, EnvError> {
+    match config.kind {
+        EnvKind::Atari => Ok(Box::new(atari::AtariEnv::new(config)?)),
+    }
+}
