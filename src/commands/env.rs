@@ -88,12 +88,16 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
 
     let secs = busy.as_secs_f64().max(1e-9);
     let steps_per_s = args.steps as f64 / secs;
+    let raw = match cfg.kind {
+        config::EnvKind::Atari => format!(
+            " ({:.0} raw frames/s)",
+            steps_per_s * f64::from(cfg.frame_skip)
+        ),
+        config::EnvKind::Catch => String::new(),
+    };
     println!(
-        "ran {} steps in {:.3} s: {:.0} steps/s ({:.0} raw frames/s), 64x64 resize included",
-        args.steps,
-        secs,
-        steps_per_s,
-        steps_per_s * f64::from(cfg.frame_skip)
+        "ran {} steps in {secs:.3} s: {steps_per_s:.0} steps/s{raw}, {side}x{side} resize included",
+        args.steps
     );
     let shown: Vec<String> = returns.iter().map(|r| format!("{r}")).collect();
     println!(

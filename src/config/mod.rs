@@ -191,35 +191,46 @@ pub fn parse(source_name: &str, text: &str, overrides: &[String]) -> Result<Conf
     }
 }
 
-/// Applies one `section.key=value` to a config. The value is read as a TOML value
-/// (`1e-4`, `true`, `[\"a\", \"b\"]`, `\"text\"`); anything that does not parse as one is taken
-/// as a bare string, so `--set env.game=breakout` works unquoted.
+/// Applies one `section.key=value` (or `section.sub.key=value`) to a config. The value is read
+/// as a TOML value (`1e-4`, `true`, `["a", "b"]`, `"text"`); anything that does not parse as one
+/// is taken as a bare string, so `--set env.game=breakout` works unquoted.
 fn apply_override(config: &Config, arg: &str) -> Result<(String, Config), String> {
     let (key, raw) = arg
         .split_once('=')
         .ok_or_else(|| "expected section.key=value".to_string())?;
     let key = key.trim();
-    let (section, field) = key
-        .split_once('.')
-        .ok_or_else(|| format!("`{key}` is not of the form section.key"))?;
+    let path: Vec<&str> = key.split('.').collect();
+    if path.len() < 2 || path.iter().any(|p| p.is_empty()) {
+        return Err(format!("`{key}` is not of the form section.key"));
+    }
     let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
         Ok(mut t) => t.remove("v").expect("just parsed"),
         Err(_) => toml::Value::String(raw.to_string()),
     };
     let mut table = toml::Table::try_from(config).map_err(|e| e.to_string())?;
-    let sections: Vec<String> = table.keys().cloned().collect();
-    let section_table = table
-        .get_mut(section)
-        .and_then(toml::Value::as_table_mut)
-        .ok_or_else(|| {
-            format!(
-                "unknown section `{section}`, expected one of {}",
-                sections.join(", ")
-            )
-        })?;
-    section_table.insert(field.to_string(), value);
+    let (field, parents) = path.split_last().expect("at least two parts");
+    let mut current = &mut table;
+    for (depth, part) in parents.iter().enumerate() {
+        let names: Vec<String> = current
+            .iter()
+            .filter(|(_, v)| v.is_table())
+            .map(|(k, _)| k.clone())
+            .collect();
+        current = current
+            .get_mut(*part)
+            .and_then(toml::Value::as_table_mut)
+            .ok_or_else(|| {
+                let what = if depth == 0 { "section" } else { "table" };
+                format!(
+                    "unknown {what} `{}`, expected one of {}",
+                    parents[..=depth].join("."),
+                    names.join(", ")
+                )
+            })?;
+    }
+    current.insert(field.to_string(), value);
     let config = Config::deserialize(toml::Value::Table(table))
-        .map_err(|e| format!("in [{section}]: {}", e.message().trim()))?;
+        .map_err(|e| format!("in [{}]: {}", parents.join("."), e.message().trim()))?;
     Ok((key.to_string(), config))
 }
 
@@ -232,35 +243,49 @@ fn line_col(source_name: &str, text: &str, offset: usize) -> String {
     format!("{source_name}:{line}:{col}")
 }
 
-/// Byte offset of `section.key` (its key) in the file, if the file sets it.
+/// Byte offset of a dotted key (`train.seed`, `env.catch.size`) in the file, if the file sets it.
 fn key_offset(text: &str, dotted: &str) -> Option<usize> {
-    let (section, field) = dotted.split_once('.')?;
     let doc = toml::de::DeTable::parse(text).ok()?;
-    let (_, sec) = doc.get_ref().iter().find(|(k, _)| k.get_ref() == section)?;
-    let toml::de::DeValue::Table(sec) = sec.get_ref() else {
-        return None;
-    };
-    sec.iter()
-        .find(|(k, _)| k.get_ref() == field)
-        .map(|(k, _)| k.span().start)
-}
-
-/// The dotted key whose entry (key or value) covers `offset`, for errors that only carry a span.
-fn key_at(text: &str, offset: usize) -> Option<String> {
-    let doc = toml::de::DeTable::parse(text).ok()?;
-    for (sk, sv) in doc.get_ref().iter() {
-        if let toml::de::DeValue::Table(sec) = sv.get_ref() {
-            for (k, v) in sec.iter() {
-                if (k.span().start..v.span().end.max(k.span().end)).contains(&offset) {
-                    return Some(format!("{}.{}", sk.get_ref(), k.get_ref()));
-                }
-            }
+    let mut table = doc.get_ref();
+    let mut parts = dotted.split('.').peekable();
+    while let Some(part) = parts.next() {
+        let (k, v) = table.iter().find(|(k, _)| k.get_ref() == part)?;
+        if parts.peek().is_none() {
+            return Some(k.span().start);
         }
-        if sk.span().contains(&offset) {
-            return Some(sk.get_ref().to_string());
-        }
+        let toml::de::DeValue::Table(inner) = v.get_ref() else {
+            return None;
+        };
+        table = inner;
     }
     None
+}
+
+/// The dotted key of the innermost entry (key or value) that covers `offset`, for errors that
+/// only carry a span.
+fn key_at(text: &str, offset: usize) -> Option<String> {
+    fn search(table: &toml::de::DeTable<'_>, offset: usize, prefix: &str) -> Option<String> {
+        for (k, v) in table.iter() {
+            let name = if prefix.is_empty() {
+                k.get_ref().to_string()
+            } else {
+                format!("{prefix}.{}", k.get_ref())
+            };
+            if let toml::de::DeValue::Table(inner) = v.get_ref() {
+                if let Some(found) = search(inner, offset, &name) {
+                    return Some(found);
+                }
+                if k.span().contains(&offset) {
+                    return Some(name);
+                }
+            } else if (k.span().start..v.span().end.max(k.span().end)).contains(&offset) {
+                return Some(name);
+            }
+        }
+        None
+    }
+    let doc = toml::de::DeTable::parse(text).ok()?;
+    search(doc.get_ref(), offset, "")
 }
 
 #[cfg(test)]
@@ -339,6 +364,26 @@ mod tests {
         assert!(p[0].message.contains("unknown field `nope`"), "{p:?}");
         let p = problems(OBJ, &["nosection.x=1"]);
         assert!(p[0].message.contains("unknown section"), "{p:?}");
+    }
+
+    #[test]
+    fn nested_tables_are_located_and_overridable() {
+        let text =
+            "[env]\nkind = \"catch\"\n[env.catch]\nballs = 0\n[objects]\nnames = [\"ball\"]\n";
+        let p = problems(text, &[]);
+        assert_eq!(p.len(), 1, "{p:?}");
+        assert_eq!(p[0].location, "test.toml:4:1");
+        assert_eq!(p[0].key.as_deref(), Some("env.catch.balls"));
+        let c = parse("t", text, &["env.catch.balls=3".into()]).unwrap();
+        assert_eq!(c.env.catch.balls, 3);
+        let p = problems(text, &["env.catch.bals=3"]);
+        assert!(
+            p[0].message
+                .contains("in [env.catch]: unknown field `bals`"),
+            "{p:?}"
+        );
+        let p = problems("[env.catch]\nsize = \"x\"\n", &[]);
+        assert_eq!(p[0].key.as_deref(), Some("env.catch.size"), "{p:?}");
     }
 
     #[test]

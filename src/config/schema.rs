@@ -28,6 +28,8 @@ pub enum EnvKind {
     /// The Arcade Learning Environment, Atari 100k protocol (SPEC.md section 1).
     #[default]
     Atari,
+    /// The built-in toy game: catch a small falling ball over a moving background.
+    Catch,
 }
 
 /// `[env]`: the environment and its protocol.
@@ -49,6 +51,8 @@ pub struct EnvSection {
     pub full_action_space: bool,
     /// Side of the square frame the visual module sees (area-filtered from the raw frame).
     pub image_size: u32,
+    /// Settings of the toy game, used when `kind = "catch"`.
+    pub catch: CatchSection,
 }
 
 impl Default for EnvSection {
@@ -62,6 +66,47 @@ impl Default for EnvSection {
             max_episode_frames: 108_000,
             full_action_space: false,
             image_size: 64,
+            catch: CatchSection::default(),
+        }
+    }
+}
+
+/// `[env.catch]`: the toy game. A ball a few pixels wide falls from the top; the paddle at the
+/// bottom catches it (+1) or misses it (-1); the background scrolls and changes colour, so
+/// reconstructing pixels rewards modelling the background, not the ball.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CatchSection {
+    /// Side of the square native frame, in pixels.
+    pub size: u32,
+    /// Side of the square ball (2 pixels after the 64x64 resize at the defaults).
+    pub ball_size: u32,
+    pub paddle_width: u32,
+    pub paddle_height: u32,
+    /// Pixels the paddle moves per LEFT/RIGHT step.
+    pub paddle_speed: u32,
+    /// Pixels the ball falls per step.
+    pub fall_speed: u32,
+    /// Largest horizontal ball speed (pixels per step, drawn per ball; walls bounce).
+    pub max_drift: u32,
+    /// Balls per episode; the episode terminates after the last one lands.
+    pub balls: u32,
+    /// Draw the moving striped background (off: plain black).
+    pub background: bool,
+}
+
+impl Default for CatchSection {
+    fn default() -> Self {
+        Self {
+            size: 128,
+            ball_size: 4,
+            paddle_width: 20,
+            paddle_height: 4,
+            paddle_speed: 6,
+            fall_speed: 4,
+            max_drift: 2,
+            balls: 10,
+            background: true,
         }
     }
 }

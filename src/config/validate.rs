@@ -61,6 +61,45 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
                 )
             });
         }
+        EnvKind::Catch => {
+            let k = &e.catch;
+            v.at_least("env.catch.size", k.size, 16);
+            v.check(k.size <= 1024, "env.catch.size", || {
+                format!("must be at most 1024 (got {})", k.size)
+            });
+            for (key, val) in [
+                ("env.catch.ball_size", k.ball_size),
+                ("env.catch.paddle_width", k.paddle_width),
+                ("env.catch.paddle_height", k.paddle_height),
+                ("env.catch.paddle_speed", k.paddle_speed),
+                ("env.catch.fall_speed", k.fall_speed),
+                ("env.catch.balls", k.balls),
+            ] {
+                v.at_least(key, val, 1);
+            }
+            v.check(k.ball_size < k.size / 2, "env.catch.ball_size", || {
+                format!(
+                    "must be less than half of env.catch.size = {} (got {})",
+                    k.size, k.ball_size
+                )
+            });
+            v.check(k.paddle_width < k.size, "env.catch.paddle_width", || {
+                format!(
+                    "must be less than env.catch.size = {} (got {})",
+                    k.size, k.paddle_width
+                )
+            });
+            v.check(
+                k.paddle_height < k.size / 2,
+                "env.catch.paddle_height",
+                || {
+                    format!(
+                        "must be less than half of env.catch.size = {} (got {})",
+                        k.size, k.paddle_height
+                    )
+                },
+            );
+        }
     }
     v.in_range(
         "env.repeat_action_probability",

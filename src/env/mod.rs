@@ -4,6 +4,7 @@
 //! the replay buffer decides what it stores as a termination (SPEC.md section 1).
 
 pub mod atari;
+pub mod catch;
 mod resize;
 
 pub use resize::AreaResize;
@@ -106,6 +107,12 @@ pub trait Env {
     fn step(&mut self, action: &Action) -> Result<Step, EnvError>;
     /// One line describing the environment and its protocol, for logs.
     fn describe(&self) -> String;
+    /// Ground-truth object masks of the current frame, where the environment knows them
+    /// (the toy game does; Atari does not): one byte per pixel, 0 = background, `i` = object
+    /// `i` (1-based, in the order of `objects.names`).
+    fn object_masks(&self) -> Option<Vec<u8>> {
+        None
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -129,5 +136,6 @@ pub enum EnvError {
 pub fn make(config: &EnvSection) -> Result<Box<dyn Env>, EnvError> {
     match config.kind {
         EnvKind::Atari => Ok(Box::new(atari::AtariEnv::new(config)?)),
+        EnvKind::Catch => Ok(Box::new(catch::CatchEnv::new(&config.catch))),
     }
 }
