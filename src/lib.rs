@@ -8,4 +8,5 @@ pub mod commands;
 pub mod config;
 pub mod device;
 pub mod env;
+pub mod replay;
 pub mod video;

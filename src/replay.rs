@@ -1,0 +1,488 @@
+//! The replay buffer: every environment step the agent took, and batches of sequences for the
+//! world model.
+//!
+//! Per step it stores the visual input (S x S RGB, u8), the K object features (f16 by default,
+//! f32 optionally) with presence flags, the action taken, the reward received, whether the step
+//! ended in a termination or a life loss (stored apart, combined on sampling), and the episode
+//! the step belongs to.
+//!
+//! Memory per step: `3 S^2` bytes for the frame, `K D b` for the features (`b` = 2 for f16, 4 for
+//! f32), `K` bytes of presence and 16 bytes of the rest. 100k steps at S = 64 with K = 3
+//! Cutie-sized features (D = 2048) in f16: 100,000 x (12,288 + 12,288 + 19) bytes = 2.46 GB
+//! (f32: 3.69 GB).
+//!
+//! Sampling follows the OC-STORM reference: a `recency_fraction` of each batch picks its
+//! sequence's episode with weight `recency_base^(episode - latest)` (times the episode's number
+//! of start positions), the rest starts uniformly anywhere. Like STORM's buffer, a sequence may
+//! run across an episode boundary; the termination flag marks it.
+
+use half::f16;
+use rand::Rng;
+
+/// How object features are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// Half the memory; features lose precision past ~3 significant digits.
+    #[default]
+    F16,
+    F32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayConfig {
+    /// Steps kept; the oldest are dropped past it.
+    pub capacity: usize,
+    /// Side of the stored square frame.
+    pub image_size: usize,
+    pub num_objects: usize,
+    pub obj_dim: usize,
+    pub precision: Precision,
+    pub recency_fraction: f64,
+    pub recency_base: f64,
+}
+
+impl ReplayConfig {
+    /// Bytes one stored step takes.
+    pub fn bytes_per_step(&self) -> usize {
+        let feature = match self.precision {
+            Precision::F16 => 2,
+            Precision::F32 => 4,
+        };
+        3 * self.image_size * self.image_size
+            + self.num_objects * self.obj_dim * feature
+            + self.num_objects
+            + 16
+    }
+}
+
+/// One environment step, as the buffer takes it.
+#[derive(Debug, Clone, Copy)]
+pub struct Transition<'a> {
+    /// The S x S RGB visual input the action was chosen from, HWC.
+    pub frame: &'a [u8],
+    /// `K * obj_dim` features (zeros for absent objects), object-major.
+    pub objects: &'a [f32],
+    /// `K` presence flags.
+    pub presence: &'a [bool],
+    pub action: u32,
+    pub reward: f32,
+    pub terminated: bool,
+    pub life_lost: bool,
+    /// First step of an episode (starts a new episode id).
+    pub first: bool,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum ReplayError {
+    #[error("{what} has {got} values, expected {expected}")]
+    Shape {
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
+    #[error("cannot sample sequences of {len} steps from {have} stored steps")]
+    TooShort { len: usize, have: usize },
+}
+
+enum Features {
+    F16(Vec<f16>),
+    F32(Vec<f32>),
+}
+
+/// A batch of `B` sequences of `T` steps, host-side, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    pub batch: usize,
+    pub len: usize,
+    /// `[B, T, 3, S, S]` in [0, 1] (CHW: what the visual encoder takes).
+    pub frames: Vec<f32>,
+    /// `[B, T, K, D]`.
+    pub objects: Vec<f32>,
+    /// `[B, T, K]`, 1 = present.
+    pub presence: Vec<f32>,
+    /// `[B, T]`.
+    pub actions: Vec<i64>,
+    /// `[B, T]`.
+    pub rewards: Vec<f32>,
+    /// `[B, T]`, 1 where the step terminated or lost a life (SPEC.md section 1).
+    pub terminations: Vec<f32>,
+}
+
+/// The buffer itself: a ring over `capacity` steps.
+pub struct ReplayBuffer {
+    cfg: ReplayConfig,
+    frames: Vec<u8>,
+    features: Features,
+    presence: Vec<bool>,
+    actions: Vec<u32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    life_lost: Vec<bool>,
+    episode: Vec<u64>,
+    /// Physical index of the oldest step.
+    oldest: usize,
+    len: usize,
+    /// Steps ever pushed, and episodes ever started.
+    pushed: u64,
+    episodes: u64,
+}
+
+impl ReplayBuffer {
+    pub fn new(cfg: ReplayConfig) -> Self {
+        let n = cfg.capacity;
+        let feat = n * cfg.num_objects * cfg.obj_dim;
+        let features = match cfg.precision {
+            Precision::F16 => Features::F16(vec![f16::ZERO; feat]),
+            Precision::F32 => Features::F32(vec![0.0; feat]),
+        };
+        Self {
+            frames: vec![0; n * 3 * cfg.image_size * cfg.image_size],
+            features,
+            presence: vec![false; n * cfg.num_objects],
+            actions: vec![0; n],
+            rewards: vec![0.0; n],
+            terminated: vec![false; n],
+            life_lost: vec![false; n],
+            episode: vec![0; n],
+            oldest: 0,
+            len: 0,
+            pushed: 0,
+            episodes: 0,
+            cfg,
+        }
+    }
+
+    pub fn config(&self) -> &ReplayConfig {
+        &self.cfg
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Steps pushed over the buffer's life (including dropped ones).
+    pub fn total_pushed(&self) -> u64 {
+        self.pushed
+    }
+
+    fn phys(&self, logical: usize) -> usize {
+        (self.oldest + logical) % self.cfg.capacity
+    }
+
+    pub fn push(&mut self, t: Transition<'_>) -> Result<(), ReplayError> {
+        let c = &self.cfg;
+        let check = |what, got, expected| {
+            if got == expected {
+                Ok(())
+            } else {
+                Err(ReplayError::Shape {
+                    what,
+                    got,
+                    expected,
+                })
+            }
+        };
+        let frame_len = 3 * c.image_size * c.image_size;
+        let (k, d) = (c.num_objects, c.obj_dim);
+        check("frame", t.frame.len(), frame_len)?;
+        check("object features", t.objects.len(), k * d)?;
+        check("presence flags", t.presence.len(), k)?;
+        if t.first || self.pushed == 0 {
+            self.episodes += 1;
+        }
+        let i = if self.len < c.capacity {
+            self.len += 1;
+            self.phys(self.len - 1)
+        } else {
+            let i = self.oldest;
+            self.oldest = (self.oldest + 1) % c.capacity;
+            i
+        };
+        self.frames[i * frame_len..(i + 1) * frame_len].copy_from_slice(t.frame);
+        match &mut self.features {
+            Features::F16(v) => {
+                for (o, x) in v[i * k * d..(i + 1) * k * d].iter_mut().zip(t.objects) {
+                    *o = f16::from_f32(*x);
+                }
+            }
+            Features::F32(v) => v[i * k * d..(i + 1) * k * d].copy_from_slice(t.objects),
+        }
+        self.presence[i * k..(i + 1) * k].copy_from_slice(t.presence);
+        self.actions[i] = t.action;
+        self.rewards[i] = t.reward;
+        self.terminated[i] = t.terminated;
+        self.life_lost[i] = t.life_lost;
+        self.episode[i] = self.episodes;
+        self.pushed += 1;
+        Ok(())
+    }
+
+    /// Logical start indices of `batch` sequences of `len` steps: the recency-weighted share
+    /// first, then the uniform share.
+    pub fn sample_starts(
+        &self,
+        batch: usize,
+        len: usize,
+        rng: &mut impl Rng,
+    ) -> Result<Vec<usize>, ReplayError> {
+        if len == 0 || self.len < len {
+            return Err(ReplayError::TooShort {
+                len,
+                have: self.len,
+            });
+        }
+        let last_start = self.len - len;
+        let recent = ((batch as f64) * self.cfg.recency_fraction).round() as usize;
+        let mut starts = Vec::with_capacity(batch);
+        if recent > 0 {
+            // Episodes as runs of logical indices, clipped to valid starts, with their weights.
+            let latest = self.episode[self.phys(self.len - 1)];
+            let mut runs: Vec<(usize, usize, f64)> = Vec::new();
+            let mut s = 0;
+            while s <= last_start {
+                let ep = self.episode[self.phys(s)];
+                let mut e = s;
+                while e < last_start && self.episode[self.phys(e + 1)] == ep {
+                    e += 1;
+                }
+                let w = self.cfg.recency_base.powf(-((latest - ep) as f64)) * (e - s + 1) as f64;
+                runs.push((s, e, w));
+                s = e + 1;
+            }
+            let total: f64 = runs.iter().map(|r| r.2).sum();
+            for _ in 0..recent {
+                let mut u = rng.random::<f64>() * total;
+                let run = runs
+                    .iter()
+                    .find(|r| {
+                        u -= r.2;
+                        u < 0.0
+                    })
+                    .unwrap_or(runs.last().expect("at least one run"));
+                starts.push(rng.random_range(run.0..=run.1));
+            }
+        }
+        while starts.len() < batch {
+            starts.push(rng.random_range(0..=last_start));
+        }
+        Ok(starts)
+    }
+
+    /// A batch of `batch` sequences of `len` steps.
+    pub fn sample(
+        &self,
+        batch: usize,
+        len: usize,
+        rng: &mut impl Rng,
+    ) -> Result<Batch, ReplayError> {
+        let starts = self.sample_starts(batch, len, rng)?;
+        Ok(self.gather(&starts, len))
+    }
+
+    /// The sequences starting at the given logical indices.
+    pub fn gather(&self, starts: &[usize], len: usize) -> Batch {
+        let c = &self.cfg;
+        let (s, k, d) = (c.image_size, c.num_objects, c.obj_dim);
+        let n = starts.len() * len;
+        let mut b = Batch {
+            batch: starts.len(),
+            len,
+            frames: Vec::with_capacity(n * 3 * s * s),
+            objects: Vec::with_capacity(n * k * d),
+            presence: Vec::with_capacity(n * k),
+            actions: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            terminations: Vec::with_capacity(n),
+        };
+        for &start in starts {
+            for t in 0..len {
+                let i = self.phys(start + t);
+                let frame = &self.frames[i * 3 * s * s..(i + 1) * 3 * s * s];
+                for ch in 0..3 {
+                    b.frames
+                        .extend(frame[ch..].iter().step_by(3).map(|&v| f32::from(v) / 255.0));
+                }
+                match &self.features {
+                    Features::F16(v) => b
+                        .objects
+                        .extend(v[i * k * d..(i + 1) * k * d].iter().map(|x| x.to_f32())),
+                    Features::F32(v) => b.objects.extend_from_slice(&v[i * k * d..(i + 1) * k * d]),
+                }
+                b.presence.extend(
+                    self.presence[i * k..(i + 1) * k]
+                        .iter()
+                        .map(|&p| f32::from(u8::from(p))),
+                );
+                b.actions.push(i64::from(self.actions[i]));
+                b.rewards.push(self.rewards[i]);
+                b.terminations
+                    .push(f32::from(u8::from(self.terminated[i] || self.life_lost[i])));
+            }
+        }
+        b
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn cfg(capacity: usize) -> ReplayConfig {
+        ReplayConfig {
+            capacity,
+            image_size: 2,
+            num_objects: 2,
+            obj_dim: 3,
+            precision: Precision::F32,
+            recency_fraction: 0.5,
+            recency_base: 1.25,
+        }
+    }
+
+    /// Pushes step `n` with every value derived from `n`.
+    fn push(buf: &mut ReplayBuffer, n: u32, first: bool) {
+        let frame = [n as u8; 12];
+        let objects = [n as f32; 6];
+        buf.push(Transition {
+            frame: &frame,
+            objects: &objects,
+            presence: &[true, n % 2 == 0],
+            action: n,
+            reward: n as f32 * 0.5,
+            terminated: false,
+            life_lost: n % 5 == 4,
+            first,
+        })
+        .unwrap();
+    }
+
+    #[test]
+    fn gather_returns_what_was_pushed_in_order_and_layout() {
+        let mut buf = ReplayBuffer::new(cfg(10));
+        for n in 0..6 {
+            push(&mut buf, n, n == 0);
+        }
+        let b = buf.gather(&[1, 3], 3);
+        assert_eq!(b.actions, [1, 2, 3, 3, 4, 5]);
+        assert_eq!(b.rewards, [0.5, 1.0, 1.5, 1.5, 2.0, 2.5]);
+        assert_eq!(b.terminations, [0.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(b.presence[..6], [1.0, 0.0, 1.0, 1.0, 1.0, 0.0]);
+        assert_eq!(b.frames.len(), 2 * 3 * 3 * 4);
+        assert!((b.frames[0] - 1.0 / 255.0).abs() < 1e-7);
+        assert_eq!(b.objects[..6], [1.0; 6]);
+    }
+
+    #[test]
+    fn ring_drops_the_oldest() {
+        let mut buf = ReplayBuffer::new(cfg(4));
+        for n in 0..7 {
+            push(&mut buf, n, n == 0);
+        }
+        assert_eq!(buf.len(), 4);
+        assert_eq!(buf.gather(&[0], 4).actions, [3, 4, 5, 6]);
+        assert_eq!(buf.total_pushed(), 7);
+    }
+
+    #[test]
+    fn wrong_shapes_are_errors() {
+        let mut buf = ReplayBuffer::new(cfg(4));
+        let err = buf
+            .push(Transition {
+                frame: &[0; 11],
+                objects: &[0.0; 6],
+                presence: &[true, true],
+                action: 0,
+                reward: 0.0,
+                terminated: false,
+                life_lost: false,
+                first: true,
+            })
+            .unwrap_err();
+        assert_eq!(
+            err,
+            ReplayError::Shape {
+                what: "frame",
+                got: 11,
+                expected: 12
+            }
+        );
+        assert!(matches!(
+            buf.sample(1, 2, &mut ChaCha8Rng::seed_from_u64(0)),
+            Err(ReplayError::TooShort { .. })
+        ));
+    }
+
+    #[test]
+    fn f16_storage_rounds_but_keeps_values() {
+        let mut c = cfg(4);
+        c.precision = Precision::F16;
+        let mut buf = ReplayBuffer::new(c);
+        buf.push(Transition {
+            frame: &[0; 12],
+            objects: &[0.1, -2.5, 1000.0, 0.0, 3.0, 1e-3],
+            presence: &[true, true],
+            action: 0,
+            reward: 0.0,
+            terminated: false,
+            life_lost: false,
+            first: true,
+        })
+        .unwrap();
+        let o = buf.gather(&[0], 1).objects;
+        for (got, want) in o.iter().zip([0.1, -2.5, 1000.0, 0.0, 3.0, 1e-3]) {
+            assert!((got - want).abs() <= want.abs() * 1e-3, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn recency_half_prefers_recent_episodes_uniform_half_does_not() {
+        let mut c = cfg(1000);
+        c.recency_fraction = 1.0;
+        let mut buf = ReplayBuffer::new(c.clone());
+        // 10 episodes of 100 steps.
+        for n in 0..1000 {
+            push(&mut buf, n, n % 100 == 0);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let starts = buf.sample_starts(20_000, 10, &mut rng).unwrap();
+        let in_last = starts.iter().filter(|&&s| s >= 900).count() as f64 / 20_000.0;
+        // The last episode has 91 valid starts (the sequence length cuts 9), the older ones
+        // 100 each, weighted 1.25^-age.
+        let older: f64 = (1..10).map(|j| 100.0 * 1.25f64.powi(-j)).sum();
+        let expected = 91.0 / (91.0 + older);
+        assert!((in_last - expected).abs() < 0.02, "{in_last} vs {expected}");
+
+        c.recency_fraction = 0.0;
+        let mut uniform = ReplayBuffer::new(c);
+        for n in 0..1000 {
+            push(&mut uniform, n, n % 100 == 0);
+        }
+        let starts = uniform.sample_starts(20_000, 10, &mut rng).unwrap();
+        let in_last = starts.iter().filter(|&&s| s >= 900).count() as f64 / 20_000.0;
+        assert!((in_last - 91.0 / 991.0).abs() < 0.02, "{in_last}");
+        assert!(starts.iter().all(|&s| s <= 990));
+    }
+
+    #[test]
+    fn paper_sized_buffer_fits_the_memory_budget() {
+        let c = ReplayConfig {
+            capacity: 100_000,
+            image_size: 64,
+            num_objects: 3,
+            obj_dim: 2048,
+            precision: Precision::F16,
+            recency_fraction: 0.5,
+            recency_base: 1.25,
+        };
+        let bytes = c.bytes_per_step() * c.capacity;
+        assert!(bytes < 6 << 30, "{bytes}");
+        assert_eq!(c.bytes_per_step(), 12_288 + 12_288 + 3 + 16);
+    }
+}
