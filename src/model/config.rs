@@ -1,0 +1,413 @@
+//! The world model's configuration: every size, switch and loss weight in one plain struct whose
+//! [`Default`] is the paper's setting (OC-STORM, both modules, Cutie features).
+
+use serde::{Deserialize, Serialize};
+
+use super::error::ModelError;
+use super::heads::{ObjectPriorHeadConfig, QueryHeadConfig, VisualPriorHeadConfig};
+use super::losses::TwoHot;
+use super::object_vae::ObjectVaeConfig;
+use super::stems::TokenStemConfig;
+use super::transformer::SpatialTemporalTransformerConfig;
+use super::visual_vae::VisualVaeConfig;
+
+/// Which observation modules the world model uses. All three share one code path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModuleSelection {
+    /// Object tokens only (the paper's "object only" ablation).
+    Objects,
+    /// The visual token only: this is STORM.
+    Visual,
+    /// K object tokens plus the visual token: OC-STORM.
+    Both,
+}
+
+impl ModuleSelection {
+    /// Whether object features are encoded and predicted.
+    pub fn has_objects(self) -> bool {
+        matches!(self, Self::Objects | Self::Both)
+    }
+
+    /// Whether the 64x64 frame is encoded and predicted.
+    pub fn has_visual(self) -> bool {
+        matches!(self, Self::Visual | Self::Both)
+    }
+}
+
+/// Weights of the terms of the world-model loss.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    /// Object-feature reconstruction.
+    pub reconstruction_objects: f32,
+    /// Frame reconstruction.
+    pub reconstruction_visual: f32,
+    /// Symlog two-hot reward cross-entropy.
+    pub reward: f32,
+    /// Termination binary cross-entropy.
+    pub termination: f32,
+    /// Dynamics KL, `KL(sg(post) || prior)` (reference code 0.5; the paper's appendix writes 1).
+    pub dynamics: f32,
+    /// Representation KL, `KL(post || sg(prior))` (reference code 0.1; the paper writes 0.5).
+    pub representation: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            reconstruction_objects: 1.0,
+            reconstruction_visual: 1.0,
+            reward: 1.0,
+            termination: 1.0,
+            dynamics: 0.5,
+            representation: 0.1,
+        }
+    }
+}
+
+/// Everything that determines the world model and its update.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorldModelConfig {
+    /// Objects, visual, or both.
+    pub modules: ModuleSelection,
+    /// Number of object slots K (ignored when objects are off).
+    pub num_objects: usize,
+    /// Size of one object feature (2048 for Cutie, 256 for SAM2).
+    pub obj_dim: usize,
+    /// Size of the discrete action set; actions are one-hot encoded inside the model.
+    pub num_actions: usize,
+
+    /// Hidden width of the object encoder and decoder MLPs.
+    pub obj_hidden: usize,
+    /// Width of the object embedding before the posterior logits.
+    pub obj_embed: usize,
+    /// Number of categorical variables per object latent.
+    pub obj_categoricals: usize,
+    /// Classes per object categorical.
+    pub obj_classes: usize,
+
+    /// Side of the square frame the visual module sees.
+    pub image_size: usize,
+    /// Input channels of the frame.
+    pub image_channels: usize,
+    /// Channels after the first convolution; each further convolution doubles them.
+    pub vis_stem_channels: usize,
+    /// Spatial side at which the convolutional encoder stops halving.
+    pub vis_final_width: usize,
+    /// Number of categorical variables of the visual latent.
+    pub vis_categoricals: usize,
+    /// Classes per visual categorical.
+    pub vis_classes: usize,
+
+    /// Transformer width D.
+    pub d_model: usize,
+    /// Number of [spatial, temporal] layer pairs.
+    pub num_layers: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+    /// Feed-forward hidden width inside every attention block and head.
+    pub ffn_hidden: usize,
+    /// Dropout in attention and feed-forward blocks.
+    pub dropout: f64,
+    /// Largest number of steps a sequence (or context plus imagination horizon) may span.
+    pub max_seq_len: usize,
+
+    /// Uniform mixture weight of every categorical distribution.
+    pub unimix: f32,
+    /// Number of two-hot reward bins.
+    pub reward_bins: usize,
+    /// Lowest reward bin, in symlog space.
+    pub reward_low: f32,
+    /// Highest reward bin, in symlog space.
+    pub reward_high: f32,
+    /// KL free bits (applied per object for object latents).
+    pub free_bits: f32,
+    /// Loss term weights.
+    pub loss_weights: LossWeights,
+
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Adam epsilon (PyTorch's default; burn's own default is 1e-5).
+    pub adam_eps: f32,
+    /// Adam beta 1.
+    pub adam_beta1: f32,
+    /// Adam beta 2.
+    pub adam_beta2: f32,
+    /// Global gradient-norm clip.
+    pub grad_clip: f32,
+}
+
+impl Default for WorldModelConfig {
+    fn default() -> Self {
+        Self {
+            modules: ModuleSelection::Both,
+            num_objects: 2,
+            obj_dim: 2048,
+            num_actions: 18,
+            obj_hidden: 1024,
+            obj_embed: 256,
+            obj_categoricals: 16,
+            obj_classes: 16,
+            image_size: 64,
+            image_channels: 3,
+            vis_stem_channels: 32,
+            vis_final_width: 4,
+            vis_categoricals: 32,
+            vis_classes: 32,
+            d_model: 256,
+            num_layers: 2,
+            num_heads: 4,
+            ffn_hidden: 512,
+            dropout: 0.1,
+            max_seq_len: 64,
+            unimix: 0.01,
+            reward_bins: 255,
+            reward_low: -20.0,
+            reward_high: 20.0,
+            free_bits: 1.0,
+            loss_weights: LossWeights::default(),
+            lr: 1e-4,
+            adam_eps: 1e-8,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            grad_clip: 1000.0,
+        }
+    }
+}
+
+impl WorldModelConfig {
+    /// The paper's model for the given modules, object count, feature size and action count.
+    pub fn paper(
+        modules: ModuleSelection,
+        num_objects: usize,
+        obj_dim: usize,
+        num_actions: usize,
+    ) -> Self {
+        Self {
+            modules,
+            num_objects,
+            obj_dim,
+            num_actions,
+            ..Self::default()
+        }
+    }
+
+    /// Number of object tokens per step (0 without the object module).
+    pub fn object_tokens(&self) -> usize {
+        if self.modules.has_objects() {
+            self.num_objects
+        } else {
+            0
+        }
+    }
+
+    /// Tokens per step: K objects (if on) plus one visual token (if on).
+    pub fn tokens_per_step(&self) -> usize {
+        self.object_tokens() + usize::from(self.modules.has_visual())
+    }
+
+    /// Size of one flattened object latent sample.
+    pub fn obj_latent_dim(&self) -> usize {
+        self.obj_categoricals * self.obj_classes
+    }
+
+    /// Size of the flattened visual latent sample.
+    pub fn vis_latent_dim(&self) -> usize {
+        self.vis_categoricals * self.vis_classes
+    }
+
+    /// Size of the actor-critic feature per step: object latents, object hidden states, visual
+    /// latent, visual hidden state, concatenated in that order.
+    pub fn feature_dim(&self) -> usize {
+        let objects = self.object_tokens() * (self.obj_latent_dim() + self.d_model);
+        let visual = if self.modules.has_visual() {
+            self.vis_latent_dim() + self.d_model
+        } else {
+            0
+        };
+        objects + visual
+    }
+
+    /// Checks that the sizes fit together; [`WorldModelConfig::init`] panics on what this refuses.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |msg: String| Err(ModelError::InvalidConfig(msg));
+        if self.modules.has_objects() && (self.num_objects == 0 || self.obj_dim == 0) {
+            return bad(format!(
+                "the object module needs num_objects > 0 and obj_dim > 0 (got {} and {})",
+                self.num_objects, self.obj_dim
+            ));
+        }
+        if self.num_actions == 0 {
+            return bad("num_actions must be positive".into());
+        }
+        if self.d_model == 0 || self.num_heads == 0 || !self.d_model.is_multiple_of(self.num_heads)
+        {
+            return bad(format!(
+                "d_model ({}) must be a positive multiple of num_heads ({})",
+                self.d_model, self.num_heads
+            ));
+        }
+        if self.num_layers == 0 || self.ffn_hidden == 0 || self.max_seq_len == 0 {
+            return bad("num_layers, ffn_hidden and max_seq_len must be positive".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout must be in [0, 1), got {}", self.dropout));
+        }
+        if !(0.0..1.0).contains(&self.unimix) {
+            return bad(format!("unimix must be in [0, 1), got {}", self.unimix));
+        }
+        if self.reward_bins < 2 || self.reward_high <= self.reward_low {
+            return bad(format!(
+                "reward bins need at least 2 bins over a non-empty range (got {} over [{}, {}])",
+                self.reward_bins, self.reward_low, self.reward_high
+            ));
+        }
+        if self.modules.has_objects()
+            && (self.obj_categoricals == 0 || self.obj_classes < 2 || self.obj_hidden == 0)
+        {
+            return bad("object latents need categoricals > 0, classes >= 2, hidden > 0".into());
+        }
+        if self.modules.has_visual() {
+            if self.vis_categoricals == 0 || self.vis_classes < 2 {
+                return bad("visual latents need categoricals > 0 and classes >= 2".into());
+            }
+            self.visual_vae().conv_widths()?;
+        }
+        Ok(())
+    }
+
+    /// The object VAE's configuration.
+    pub fn object_vae(&self) -> ObjectVaeConfig {
+        ObjectVaeConfig {
+            obj_dim: self.obj_dim,
+            hidden: self.obj_hidden,
+            embed: self.obj_embed,
+            ffn_hidden: self.obj_embed * 2,
+            categoricals: self.obj_categoricals,
+            classes: self.obj_classes,
+            unimix: self.unimix,
+            dropout: self.dropout,
+        }
+    }
+
+    /// The visual VAE's configuration.
+    pub fn visual_vae(&self) -> VisualVaeConfig {
+        VisualVaeConfig {
+            image_size: self.image_size,
+            channels: self.image_channels,
+            stem_channels: self.vis_stem_channels,
+            final_width: self.vis_final_width,
+            categoricals: self.vis_categoricals,
+            classes: self.vis_classes,
+            unimix: self.unimix,
+        }
+    }
+
+    /// The object token stem (latent sample plus one-hot action -> D).
+    pub fn object_stem(&self) -> TokenStemConfig {
+        TokenStemConfig {
+            d_input: self.obj_latent_dim() + self.num_actions,
+            d_model: self.d_model,
+        }
+    }
+
+    /// The visual token stem (latent sample plus one-hot action -> D).
+    pub fn visual_stem(&self) -> TokenStemConfig {
+        TokenStemConfig {
+            d_input: self.vis_latent_dim() + self.num_actions,
+            d_model: self.d_model,
+        }
+    }
+
+    /// The sequence model.
+    pub fn transformer(&self) -> SpatialTemporalTransformerConfig {
+        SpatialTemporalTransformerConfig {
+            d_model: self.d_model,
+            num_layers: self.num_layers,
+            num_heads: self.num_heads,
+            ffn_hidden: self.ffn_hidden,
+            dropout: self.dropout,
+            max_seq_len: self.max_seq_len,
+            num_slots: self.tokens_per_step(),
+        }
+    }
+
+    /// The per-object dynamics prior head.
+    pub fn object_prior(&self) -> ObjectPriorHeadConfig {
+        ObjectPriorHeadConfig {
+            d_model: self.d_model,
+            ffn_hidden: self.ffn_hidden,
+            categoricals: self.obj_categoricals,
+            classes: self.obj_classes,
+            unimix: self.unimix,
+            dropout: self.dropout,
+        }
+    }
+
+    /// The visual dynamics prior head.
+    pub fn visual_prior(&self) -> VisualPriorHeadConfig {
+        VisualPriorHeadConfig {
+            d_model: self.d_model,
+            categoricals: self.vis_categoricals,
+            classes: self.vis_classes,
+            unimix: self.unimix,
+        }
+    }
+
+    /// A query-token head over the tokens of one step with `d_output` outputs.
+    pub fn query_head(&self, d_output: usize) -> QueryHeadConfig {
+        QueryHeadConfig {
+            d_model: self.d_model,
+            num_heads: self.num_heads,
+            ffn_hidden: self.ffn_hidden,
+            dropout: self.dropout,
+            d_output,
+        }
+    }
+
+    /// The reward bins.
+    pub fn two_hot(&self) -> TwoHot {
+        TwoHot::new(self.reward_bins, self.reward_low, self.reward_high)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid_and_sizes_follow_modules() {
+        let cfg = WorldModelConfig::default();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.tokens_per_step(), 3);
+        assert_eq!(cfg.feature_dim(), 2 * (256 + 256) + 1024 + 256);
+
+        let visual = WorldModelConfig::paper(ModuleSelection::Visual, 5, 2048, 6);
+        assert_eq!(visual.tokens_per_step(), 1);
+        assert_eq!(visual.feature_dim(), 1024 + 256);
+
+        let objects = WorldModelConfig::paper(ModuleSelection::Objects, 3, 256, 6);
+        assert_eq!(objects.tokens_per_step(), 3);
+        assert_eq!(objects.feature_dim(), 3 * (256 + 256));
+    }
+
+    #[test]
+    fn validate_refuses_bad_sizes() {
+        let cfg = WorldModelConfig {
+            num_heads: 3,
+            ..WorldModelConfig::default()
+        };
+        assert!(cfg.validate().is_err());
+        let cfg = WorldModelConfig {
+            modules: ModuleSelection::Objects,
+            num_objects: 0,
+            ..WorldModelConfig::default()
+        };
+        assert!(cfg.validate().is_err());
+        let cfg = WorldModelConfig {
+            image_size: 48,
+            ..WorldModelConfig::default()
+        };
+        assert!(cfg.validate().is_err());
+    }
+}

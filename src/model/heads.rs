@@ -1,0 +1,174 @@
+//! Heads on the transformer's hidden states: dynamics priors and the query-token heads that read
+//! reward and termination from the tokens of one step.
+
+use burn::module::{Module, Param};
+use burn::nn::{Initializer, Linear, LinearConfig};
+use burn::tensor::{Device, Tensor};
+
+use super::latent::unimix_log_probs;
+use super::layers::FeedForward;
+use super::transformer::{AttentionBlock, AttentionBlockConfig};
+
+/// Sizes of the per-object prior head.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectPriorHeadConfig {
+    /// Hidden width D.
+    pub d_model: usize,
+    /// Feed-forward hidden width.
+    pub ffn_hidden: usize,
+    /// Categorical variables per object.
+    pub categoricals: usize,
+    /// Classes per categorical.
+    pub classes: usize,
+    /// Uniform mixture weight.
+    pub unimix: f32,
+    /// Dropout of the feed-forward block.
+    pub dropout: f64,
+}
+
+impl ObjectPriorHeadConfig {
+    /// Builds the head.
+    pub fn init(&self, device: &Device) -> ObjectPriorHead {
+        ObjectPriorHead {
+            ffn: FeedForward::new(self.d_model, self.ffn_hidden, self.dropout, device),
+            logits: LinearConfig::new(self.d_model, self.categoricals * self.classes).init(device),
+            categoricals: self.categoricals,
+            classes: self.classes,
+            unimix: self.unimix,
+        }
+    }
+}
+
+/// Prior over each object's next latent from that object's hidden state.
+#[derive(Module, Debug)]
+pub struct ObjectPriorHead {
+    ffn: FeedForward,
+    logits: Linear,
+    categoricals: usize,
+    classes: usize,
+    unimix: f32,
+}
+
+impl ObjectPriorHead {
+    /// # Shapes
+    /// - `hidden`: `[batch, time, objects, d_model]`
+    /// - output: `[batch, time, objects, categoricals, classes]` (log-probabilities)
+    pub fn forward(&self, hidden: Tensor<4>) -> Tensor<5> {
+        let [b, t, k, _] = hidden.dims();
+        let logits = self.logits.forward(self.ffn.forward(hidden));
+        unimix_log_probs(
+            logits.reshape([b, t, k, self.categoricals, self.classes]),
+            self.unimix,
+        )
+    }
+}
+
+/// Sizes of the visual prior head.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VisualPriorHeadConfig {
+    /// Hidden width D.
+    pub d_model: usize,
+    /// Categorical variables.
+    pub categoricals: usize,
+    /// Classes per categorical.
+    pub classes: usize,
+    /// Uniform mixture weight.
+    pub unimix: f32,
+}
+
+impl VisualPriorHeadConfig {
+    /// Builds the head.
+    pub fn init(&self, device: &Device) -> VisualPriorHead {
+        VisualPriorHead {
+            logits: LinearConfig::new(self.d_model, self.categoricals * self.classes).init(device),
+            categoricals: self.categoricals,
+            classes: self.classes,
+            unimix: self.unimix,
+        }
+    }
+}
+
+/// Prior over the next visual latent from the visual token's hidden state.
+#[derive(Module, Debug)]
+pub struct VisualPriorHead {
+    logits: Linear,
+    categoricals: usize,
+    classes: usize,
+    unimix: f32,
+}
+
+impl VisualPriorHead {
+    /// # Shapes
+    /// - `hidden`: `[batch, time, d_model]`
+    /// - output: `[batch, time, categoricals, classes]` (log-probabilities)
+    pub fn forward(&self, hidden: Tensor<3>) -> Tensor<4> {
+        let [b, t, _] = hidden.dims();
+        let logits = self.logits.forward(hidden);
+        unimix_log_probs(
+            logits.reshape([b, t, self.categoricals, self.classes]),
+            self.unimix,
+        )
+    }
+}
+
+/// Sizes of a query-token head.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QueryHeadConfig {
+    /// Hidden width D.
+    pub d_model: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+    /// Feed-forward hidden width.
+    pub ffn_hidden: usize,
+    /// Dropout.
+    pub dropout: f64,
+    /// Outputs (255 reward bins, or 1 termination logit).
+    pub d_output: usize,
+}
+
+impl QueryHeadConfig {
+    /// Builds the head.
+    pub fn init(&self, device: &Device) -> QueryHead {
+        QueryHead {
+            query: Initializer::Normal {
+                mean: 0.0,
+                std: 1.0,
+            }
+            .init([self.d_model], device),
+            block: AttentionBlockConfig {
+                d_model: self.d_model,
+                num_heads: self.num_heads,
+                ffn_hidden: self.ffn_hidden,
+                dropout: self.dropout,
+            }
+            .init(device),
+            out: LinearConfig::new(self.d_model, self.d_output).init(device),
+            d_model: self.d_model,
+        }
+    }
+}
+
+/// A learned query token prepended to the tokens of one step; one attention block (no mask) runs
+/// over them and the query's output is mapped to the head's outputs. Reading all K+1 tokens this
+/// way lets reward and termination depend on every object and the frame at once.
+#[derive(Module, Debug)]
+pub struct QueryHead {
+    query: Param<Tensor<1>>,
+    block: AttentionBlock,
+    out: Linear,
+    d_model: usize,
+}
+
+impl QueryHead {
+    /// # Shapes
+    /// - `hidden`: `[batch, time, slots, d_model]`
+    /// - output: `[batch, time, d_output]`
+    pub fn forward(&self, hidden: Tensor<4>) -> Tensor<3> {
+        let [b, t, n, d] = hidden.dims();
+        let query = self.query.val().reshape([1, 1, d]).expand([b * t, 1, d]);
+        let tokens = Tensor::cat(vec![query, hidden.reshape([b * t, n, d])], 1);
+        let attended = self.block.forward(tokens, None);
+        let own = attended.slice([0..b * t, 0..1]).reshape([b, t, d]);
+        self.out.forward(own)
+    }
+}

@@ -1,0 +1,221 @@
+//! Categorical latents: uniform mixing, straight-through sampling, KL divergence and free bits.
+//!
+//! Distributions are carried as normalised log-probabilities over the last axis.
+
+use burn::tensor::activation::{log_softmax, softmax};
+use burn::tensor::{Int, Tensor};
+
+/// Log-probabilities of `(1 - unimix) * softmax(logits) + unimix / classes` over the last axis.
+///
+/// The uniform floor keeps every class possible, which bounds the KL terms and the gradients of
+/// the straight-through estimator.
+///
+/// # Shapes
+/// - `logits`: `[..., classes]`
+/// - output: `[..., classes]`
+pub fn unimix_log_probs<const D: usize>(logits: Tensor<D>, unimix: f32) -> Tensor<D> {
+    if unimix == 0.0 {
+        return log_softmax(logits, D - 1);
+    }
+    let classes = logits.dims()[D - 1] as f32;
+    softmax(logits, D - 1)
+        .mul_scalar(1.0 - unimix)
+        .add_scalar(unimix / classes)
+        .log()
+}
+
+/// Draws one class per categorical and returns `onehot + probs - sg(probs)`: the value is the
+/// one-hot sample, the gradient is that of the probabilities.
+///
+/// Uses the random generator of the tensor's device.
+///
+/// # Shapes
+/// - `log_probs`: `[..., classes]`
+/// - output: `[..., classes]`
+pub fn straight_through_sample<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
+    let probs = log_probs.exp();
+    let onehot = sample_one_hot(probs.clone().detach());
+    onehot + probs.clone() - probs.detach()
+}
+
+/// The most likely class of each categorical as a one-hot vector (no gradient).
+///
+/// # Shapes
+/// - `log_probs`: `[..., classes]`
+/// - output: `[..., classes]`
+pub fn mode_one_hot<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
+    let shape = log_probs.shape();
+    let classes = shape[D - 1];
+    let rows = shape.num_elements() / classes;
+    let index: Tensor<2, Int> = log_probs.detach().reshape([rows, classes]).argmax(1);
+    let onehot: Tensor<2> = index.squeeze_dim::<1>(1).one_hot::<2>(classes).float();
+    onehot.reshape(shape)
+}
+
+/// One draw per row of `probs` (rows sum to one), as one-hot vectors.
+fn sample_one_hot<const D: usize>(probs: Tensor<D>) -> Tensor<D> {
+    let shape = probs.shape();
+    let classes = shape[D - 1];
+    let rows = shape.num_elements() / classes;
+    let index: Tensor<2, Int> = probs.reshape([rows, classes]).categorical(1);
+    let onehot: Tensor<2> = index.squeeze_dim::<1>(1).one_hot::<2>(classes).float();
+    onehot.reshape(shape)
+}
+
+/// `KL(p || q)` per categorical, summed over classes (the last axis is kept with size 1).
+///
+/// # Shapes
+/// - `log_p`, `log_q`: `[..., classes]`
+/// - output: `[..., 1]`
+pub fn categorical_kl<const D: usize>(log_p: Tensor<D>, log_q: Tensor<D>) -> Tensor<D> {
+    let p = log_p.clone().exp();
+    (p * (log_p - log_q)).sum_dim(D - 1)
+}
+
+/// Free bits: the KL is not pushed below `free_bits`, so latents keep some information.
+///
+/// # Shapes
+/// - `kl`: any
+/// - output: same as `kl`
+pub fn free_bits<const D: usize>(kl: Tensor<D>, free_bits: f32) -> Tensor<D> {
+    kl.clamp_min(free_bits)
+}
+
+/// The KL term of object latents: summed over categoricals, averaged over batch and time per
+/// object, clipped at `free_bits` per object, then averaged over objects. Returns the clipped loss
+/// and the unclipped mean KL (for logging).
+///
+/// # Shapes
+/// - `log_p`, `log_q`: `[batch, time, objects, categoricals, classes]`
+/// - outputs: `[1]`, `[1]`
+pub fn object_kl_loss(log_p: Tensor<5>, log_q: Tensor<5>, bits: f32) -> (Tensor<1>, Tensor<1>) {
+    let [b, t, k, c, _] = log_p.dims();
+    let kl: Tensor<3> = categorical_kl(log_p, log_q)
+        .reshape([b, t, k, c])
+        .sum_dim(3)
+        .reshape([b, t, k]);
+    let raw = kl.clone().mean().reshape([1]);
+    let per_object: Tensor<1> = kl.reshape([b * t, k]).mean_dim(0).reshape([k]);
+    (free_bits(per_object, bits).mean().reshape([1]), raw)
+}
+
+/// The KL term of the visual latent: summed over categoricals, averaged over batch and time,
+/// clipped at `free_bits`. Returns the clipped loss and the unclipped mean KL.
+///
+/// # Shapes
+/// - `log_p`, `log_q`: `[batch, time, categoricals, classes]`
+/// - outputs: `[1]`, `[1]`
+pub fn visual_kl_loss(log_p: Tensor<4>, log_q: Tensor<4>, bits: f32) -> (Tensor<1>, Tensor<1>) {
+    let [b, t, c, _] = log_p.dims();
+    let kl = categorical_kl(log_p, log_q).reshape([b * t, c]).sum_dim(1);
+    let raw = kl.mean().reshape([1]);
+    (free_bits(raw.clone(), bits), raw)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, Distribution, Tolerance};
+
+    fn scalar(t: Tensor<1>) -> f32 {
+        t.into_data().try_to_vec::<f32>().unwrap()[0]
+    }
+
+    #[test]
+    fn unimix_floors_probabilities_and_normalises() {
+        let device = Device::flex();
+        let logits = Tensor::<2>::from_floats([[100.0, 0.0, 0.0, 0.0]], &device);
+        let probs = unimix_log_probs(logits, 0.01).exp();
+        let expected = Tensor::<2>::from_floats([[0.99 + 0.0025, 0.0025, 0.0025, 0.0025]], &device);
+        probs
+            .into_data()
+            .assert_approx_eq::<f32>(&expected.into_data(), Tolerance::absolute(1e-6));
+    }
+
+    #[test]
+    fn straight_through_value_is_one_hot_and_gradient_is_probs() {
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        let logits =
+            Tensor::<3>::random([4, 5, 6], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let sample = straight_through_sample(unimix_log_probs(logits.clone(), 0.01));
+        let values = sample
+            .clone()
+            .inner()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        for row in values.chunks(6) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+            assert_eq!(row.iter().filter(|v| (**v - 1.0).abs() < 1e-5).count(), 1);
+        }
+        // A weighted sum of the sample must send gradient to the logits through the probs.
+        let weights = Tensor::<3>::random([4, 5, 6], Distribution::Normal(0.0, 1.0), &device);
+        let grads = (sample * weights).sum().backward();
+        let g = logits.grad(&grads).unwrap();
+        assert!(scalar(g.abs().sum().reshape([1])) > 0.0);
+    }
+
+    #[test]
+    fn mode_picks_the_largest_class() {
+        let device = Device::flex();
+        let logits = Tensor::<2>::from_floats([[0.0, 3.0, 1.0], [5.0, 0.0, 1.0]], &device);
+        let mode = mode_one_hot(logits);
+        let expected = Tensor::<2>::from_floats([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]], &device);
+        mode.into_data()
+            .assert_approx_eq::<f32>(&expected.into_data(), Tolerance::absolute(1e-6));
+    }
+
+    #[test]
+    fn kl_matches_hand_computation() {
+        let device = Device::flex();
+        let p = Tensor::<2>::from_floats([[0.5f32.ln(), 0.5f32.ln()]], &device);
+        let q = Tensor::<2>::from_floats([[0.25f32.ln(), 0.75f32.ln()]], &device);
+        let kl = scalar(categorical_kl(p, q).reshape([1]));
+        let expected = 0.5 * (0.5f32 / 0.25).ln() + 0.5 * (0.5f32 / 0.75).ln();
+        assert!((kl - expected).abs() < 1e-6, "{kl} vs {expected}");
+    }
+
+    #[test]
+    fn free_bits_clamp_the_kl_at_one_per_object() {
+        let device = Device::flex();
+        // Object 0: identical distributions (KL 0, clipped to 1). Object 1: KL well above 1.
+        let classes = 4;
+        let uniform = (1.0f32 / classes as f32).ln();
+        let peaked_p = [0.97f32, 0.01, 0.01, 0.01].map(f32::ln);
+        let peaked_q = [0.01f32, 0.01, 0.01, 0.97].map(f32::ln);
+        let mut p = Vec::new();
+        let mut q = Vec::new();
+        for _bt in 0..2 {
+            p.extend([uniform; 4]);
+            q.extend([uniform; 4]);
+            p.extend(peaked_p);
+            q.extend(peaked_q);
+        }
+        let p = Tensor::<1>::from_floats(p.as_slice(), &device).reshape([2, 1, 2, 1, classes]);
+        let q = Tensor::<1>::from_floats(q.as_slice(), &device).reshape([2, 1, 2, 1, classes]);
+        let kl1: f32 = peaked_p
+            .iter()
+            .zip(peaked_q.iter())
+            .map(|(lp, lq)| lp.exp() * (lp - lq))
+            .sum();
+        assert!(kl1 > 1.0);
+        let (loss, raw) = object_kl_loss(p.clone(), q.clone(), 1.0);
+        let (loss, raw) = (scalar(loss), scalar(raw));
+        assert!((raw - kl1 / 2.0).abs() < 1e-4, "raw {raw}");
+        // Per-object clipping: (max(1, 0) + max(1, kl1)) / 2, not max(1, kl1 / 2).
+        assert!((loss - (1.0 + kl1) / 2.0).abs() < 1e-4, "loss {loss}");
+
+        // Both objects below the floor: the loss is exactly the floor and carries no gradient.
+        let (loss, _) = object_kl_loss(q.clone(), q, 1.0);
+        assert!((scalar(loss) - 1.0).abs() < 1e-6);
+
+        let (vloss, vraw) = visual_kl_loss(
+            p.reshape([2, 2, 1, classes]).slice([0..2, 0..1]),
+            Tensor::<4>::full([2, 1, 1, classes], uniform, &device),
+            1.0,
+        );
+        assert!(scalar(vraw) < 1e-6);
+        assert!((scalar(vloss) - 1.0).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,425 @@
+//! The spatial-temporal transformer and its key/value cache.
+//!
+//! Each layer runs a spatial block (attention across the tokens of one step) and then a temporal
+//! block (causal attention along each token slot's own stream of steps). Blocks are post-norm, as
+//! in the STORM reference, so a step's output depends only on the inputs of that step and earlier
+//! ones. That is what makes the cache exact: the temporal blocks keep the projected keys and
+//! values of every step seen so far, and a new step projects only its own tokens and attends over
+//! the kept ones.
+
+use burn::module::{Module, Param};
+use burn::nn::{
+    Dropout, DropoutConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
+};
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::layers::{BLOCK_NORM_EPS, FeedForward};
+
+/// Added to attention scores of masked positions; far below any real score, yet finite so that
+/// a fully masked row could never turn into NaN.
+const MASKED_SCORE: f32 = -1e9;
+
+/// Sizes of one attention block.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AttentionBlockConfig {
+    /// Token width.
+    pub d_model: usize,
+    /// Attention heads (must divide `d_model`).
+    pub num_heads: usize,
+    /// Feed-forward hidden width.
+    pub ffn_hidden: usize,
+    /// Dropout on attention weights, the attention output and the feed-forward output.
+    pub dropout: f64,
+}
+
+impl AttentionBlockConfig {
+    /// Builds the block.
+    pub fn init(&self, device: &Device) -> AttentionBlock {
+        assert!(
+            self.num_heads > 0 && self.d_model.is_multiple_of(self.num_heads),
+            "num_heads ({}) must divide d_model ({})",
+            self.num_heads,
+            self.d_model
+        );
+        let d = self.d_model;
+        AttentionBlock {
+            // One fused projection: a single matmul instead of three.
+            qkv: LinearConfig::new(d, 3 * d).with_bias(false).init(device),
+            out: LinearConfig::new(d, d).with_bias(false).init(device),
+            attn_dropout: DropoutConfig::new(self.dropout).init(),
+            out_dropout: DropoutConfig::new(self.dropout).init(),
+            norm: LayerNormConfig::new(d)
+                .with_epsilon(BLOCK_NORM_EPS)
+                .init(device),
+            ffn: FeedForward::new(d, self.ffn_hidden, self.dropout, device),
+            d_model: d,
+            num_heads: self.num_heads,
+        }
+    }
+}
+
+/// Post-norm multi-head self-attention followed by a post-norm feed-forward block.
+#[derive(Module, Debug)]
+pub struct AttentionBlock {
+    qkv: Linear,
+    out: Linear,
+    attn_dropout: Dropout,
+    out_dropout: Dropout,
+    norm: LayerNorm,
+    ffn: FeedForward,
+    d_model: usize,
+    num_heads: usize,
+}
+
+/// Keys and values of one attention block: `[sequences, heads, positions, head_dim]` each.
+pub type KeyValues = (Tensor<4>, Tensor<4>);
+
+impl AttentionBlock {
+    /// Self-attention within each sequence.
+    ///
+    /// # Shapes
+    /// - `x`: `[sequences, len, d_model]`
+    /// - `mask_bias`: `[len, len]`, added to the scores (0 or a large negative number)
+    /// - output: `[sequences, len, d_model]`
+    pub fn forward(&self, x: Tensor<3>, mask_bias: Option<Tensor<2>>) -> Tensor<3> {
+        self.forward_with_past(x, None, mask_bias).0
+    }
+
+    /// Self-attention of `len` new positions over `past` keys/values followed by their own.
+    /// Returns the output and the keys/values of past and new positions together.
+    ///
+    /// # Shapes
+    /// - `x`: `[sequences, len, d_model]`
+    /// - `past`: `[sequences, heads, past_len, head_dim]` twice
+    /// - `mask_bias`: `[len, past_len + len]`
+    /// - output: `[sequences, len, d_model]`, keys/values `[sequences, heads, past_len + len,
+    ///   head_dim]`
+    pub fn forward_with_past(
+        &self,
+        x: Tensor<3>,
+        past: Option<KeyValues>,
+        mask_bias: Option<Tensor<2>>,
+    ) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
+        let [s, l, d] = x.dims();
+        assert_eq!(
+            d, self.d_model,
+            "attention input has width {d}, expected {}",
+            self.d_model
+        );
+        let h = self.num_heads;
+        let dk = d / h;
+        let split = |t: Tensor<3>| t.reshape([s, l, h, dk]).swap_dims(1, 2);
+
+        let mut qkv = self.qkv.forward(x.clone()).chunk(3, 2);
+        let v = split(qkv.pop().unwrap());
+        let k = split(qkv.pop().unwrap());
+        let q = split(qkv.pop().unwrap());
+        let (k, v) = match past {
+            Some((pk, pv)) => {
+                assert_eq!(
+                    pk.dims()[0],
+                    s,
+                    "cached keys belong to {} sequences, not {s}",
+                    pk.dims()[0]
+                );
+                (Tensor::cat(vec![pk, k], 2), Tensor::cat(vec![pv, v], 2))
+            }
+            None => (k, v),
+        };
+        let total = k.dims()[2];
+
+        let mut scores = q
+            .matmul(k.clone().swap_dims(2, 3))
+            .div_scalar((dk as f32).sqrt());
+        if let Some(bias) = mask_bias {
+            assert_eq!(
+                bias.dims(),
+                [l, total],
+                "attention mask does not fit the positions"
+            );
+            scores = scores + bias.reshape([1, 1, l, total]);
+        }
+        let weights = self.attn_dropout.forward(softmax(scores, 3));
+        let context = weights.matmul(v.clone()).swap_dims(1, 2).reshape([s, l, d]);
+        let y = self.out_dropout.forward(self.out.forward(context));
+        let y = self.ffn.forward(self.norm.forward(x + y));
+        (y, k, v)
+    }
+}
+
+/// Scores bias for `len` new positions starting at absolute position `offset`, attending to all
+/// `offset + len` positions: position `offset + i` may see `j <= offset + i`.
+///
+/// # Shapes
+/// - output: `[len, offset + len]`
+pub fn causal_mask_bias(len: usize, offset: usize, device: &Device) -> Tensor<2> {
+    let total = offset + len;
+    let values: Vec<f32> = (0..len)
+        .flat_map(|i| (0..total).map(move |j| if j <= offset + i { 0.0 } else { MASKED_SCORE }))
+        .collect();
+    Tensor::from_data(TensorData::new(values, [len, total]), device)
+}
+
+/// Sizes of the sequence model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpatialTemporalTransformerConfig {
+    /// Token width D.
+    pub d_model: usize,
+    /// Number of [spatial, temporal] layer pairs.
+    pub num_layers: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+    /// Feed-forward hidden width.
+    pub ffn_hidden: usize,
+    /// Dropout.
+    pub dropout: f64,
+    /// Steps covered by the learned temporal embedding.
+    pub max_seq_len: usize,
+    /// Tokens per step (K objects and/or one visual token).
+    pub num_slots: usize,
+}
+
+impl SpatialTemporalTransformerConfig {
+    /// Builds the transformer.
+    pub fn init(&self, device: &Device) -> SpatialTemporalTransformer {
+        let block = AttentionBlockConfig {
+            d_model: self.d_model,
+            num_heads: self.num_heads,
+            ffn_hidden: self.ffn_hidden,
+            dropout: self.dropout,
+        };
+        // Learned embeddings start as N(0, 1), like torch.nn.Embedding in the reference.
+        let embedding = Initializer::Normal {
+            mean: 0.0,
+            std: 1.0,
+        };
+        SpatialTemporalTransformer {
+            spatial_embedding: embedding.init([self.num_slots, self.d_model], device),
+            temporal_embedding: embedding.init([self.max_seq_len, self.d_model], device),
+            input_norm: LayerNormConfig::new(self.d_model)
+                .with_epsilon(BLOCK_NORM_EPS)
+                .init(device),
+            layers: (0..self.num_layers)
+                .map(|_| SpatialTemporalLayer {
+                    spatial: block.init(device),
+                    temporal: block.init(device),
+                })
+                .collect(),
+            d_model: self.d_model,
+            num_slots: self.num_slots,
+            max_seq_len: self.max_seq_len,
+        }
+    }
+}
+
+/// One spatial block and one temporal block.
+#[derive(Module, Debug)]
+pub struct SpatialTemporalLayer {
+    spatial: AttentionBlock,
+    temporal: AttentionBlock,
+}
+
+/// Learned slot and step embeddings, an input LayerNorm and the layer stack.
+#[derive(Module, Debug)]
+pub struct SpatialTemporalTransformer {
+    spatial_embedding: Param<Tensor<2>>,
+    temporal_embedding: Param<Tensor<2>>,
+    input_norm: LayerNorm,
+    layers: Vec<SpatialTemporalLayer>,
+    d_model: usize,
+    num_slots: usize,
+    max_seq_len: usize,
+}
+
+/// Keys and values of every temporal block for the steps seen so far, per token stream.
+///
+/// The spatial blocks run within one step and need no cache.
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    layers: Vec<Option<KeyValues>>,
+    len: usize,
+}
+
+impl KvCache {
+    /// An empty cache for a transformer with `num_layers` layers.
+    pub fn new(num_layers: usize) -> Self {
+        Self {
+            layers: vec![None; num_layers],
+            len: 0,
+        }
+    }
+
+    /// Number of steps held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether no step is held yet.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Keys and values of layer `layer`, `[batch * slots, heads, steps, head_dim]` each.
+    pub fn layer(&self, layer: usize) -> Option<&KeyValues> {
+        self.layers.get(layer).and_then(Option::as_ref)
+    }
+
+    /// The same cache with every tensor cut from the autodiff graph.
+    pub fn detach(self) -> Self {
+        Self {
+            layers: self
+                .layers
+                .into_iter()
+                .map(|kv| kv.map(|(k, v)| (k.detach(), v.detach())))
+                .collect(),
+            len: self.len,
+        }
+    }
+}
+
+impl SpatialTemporalTransformer {
+    /// Number of layer pairs.
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    /// A causal pass over whole sequences.
+    ///
+    /// # Shapes
+    /// - `tokens`: `[batch, time, slots, d_model]`
+    /// - output: `[batch, time, slots, d_model]`
+    pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
+        let mut cache = KvCache::new(self.layers.len());
+        self.forward_cached(tokens, &mut cache)
+    }
+
+    /// A causal pass over `time` new steps that follow the steps held in `cache`; their keys and
+    /// values are appended to it. With an empty cache this is [`forward`](Self::forward); with one
+    /// step at a time it is incremental decoding, and the two agree.
+    ///
+    /// # Shapes
+    /// - `tokens`: `[batch, time, slots, d_model]`
+    /// - output: `[batch, time, slots, d_model]`
+    ///
+    /// # Panics
+    /// If the shapes do not fit the model or the cache, or if the cache plus the new steps run
+    /// past `max_seq_len`.
+    pub fn forward_cached(&self, tokens: Tensor<4>, cache: &mut KvCache) -> Tensor<4> {
+        let [b, t, n, d] = tokens.dims();
+        assert_eq!(
+            [n, d],
+            [self.num_slots, self.d_model],
+            "transformer input must have {} slots of width {}",
+            self.num_slots,
+            self.d_model
+        );
+        assert_eq!(
+            cache.layers.len(),
+            self.layers.len(),
+            "cache made for another transformer"
+        );
+        let offset = cache.len;
+        assert!(
+            offset + t <= self.max_seq_len,
+            "{offset} cached + {t} new steps exceed max_seq_len {}",
+            self.max_seq_len
+        );
+        let device = tokens.device();
+        let spatial = self.spatial_embedding.val().reshape([1, 1, n, d]);
+        let temporal = self
+            .temporal_embedding
+            .val()
+            .slice(offset..offset + t)
+            .reshape([1, t, 1, d]);
+        let mut x = self.input_norm.forward(tokens + spatial + temporal);
+
+        // A single new step may see every cached step: no mask needed.
+        let mask = (t > 1).then(|| causal_mask_bias(t, offset, &device));
+        for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
+            x = layer
+                .spatial
+                .forward(x.reshape([b * t, n, d]), None)
+                .reshape([b, t, n, d]);
+            let streams = x.swap_dims(1, 2).reshape([b * n, t, d]);
+            let (y, k, v) = layer
+                .temporal
+                .forward_with_past(streams, kv.take(), mask.clone());
+            *kv = Some((k, v));
+            x = y.reshape([b, n, t, d]).swap_dims(1, 2);
+        }
+        cache.len += t;
+        x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn config() -> SpatialTemporalTransformerConfig {
+        SpatialTemporalTransformerConfig {
+            d_model: 16,
+            num_layers: 2,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+            max_seq_len: 12,
+            num_slots: 3,
+        }
+    }
+
+    fn max_abs_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    #[test]
+    fn mask_bias_is_causal_with_offset() {
+        let device = Device::flex();
+        let m = causal_mask_bias(2, 3, &device)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let allowed: Vec<bool> = m.iter().map(|v| *v == 0.0).collect();
+        assert_eq!(
+            allowed,
+            vec![true, true, true, true, false, true, true, true, true, true]
+        );
+    }
+
+    #[test]
+    fn cached_decoding_matches_full_causal_pass() {
+        // Inference device: dropout is off.
+        let device = Device::flex();
+        device.seed(7);
+        let model = config().init(&device);
+        let tokens = Tensor::<4>::random([2, 7, 3, 16], Distribution::Normal(0.0, 1.0), &device);
+        let full = model.forward(tokens.clone());
+
+        let mut cache = KvCache::new(model.num_layers());
+        let mut parts = vec![model.forward_cached(tokens.clone().slice([0..2, 0..3]), &mut cache)];
+        for t in 3..7 {
+            parts.push(model.forward_cached(tokens.clone().slice([0..2, t..t + 1]), &mut cache));
+        }
+        assert_eq!(cache.len(), 7);
+        let incremental = Tensor::cat(parts, 1);
+        let diff = max_abs_diff(full.clone(), incremental);
+        assert!(diff < 1e-4, "max abs diff {diff}");
+
+        // The future must not leak into the past: changing step 5 leaves steps 0..5 unchanged.
+        let mut changed = tokens.clone();
+        changed = changed.slice_assign(
+            [0..2, 5..6],
+            Tensor::random([2, 1, 3, 16], Distribution::Normal(0.0, 1.0), &device),
+        );
+        let other = model.forward(changed);
+        let early = max_abs_diff(
+            full.clone().slice([0..2, 0..5]),
+            other.clone().slice([0..2, 0..5]),
+        );
+        assert!(early < 1e-5, "causality broken: {early}");
+        let late = max_abs_diff(full.slice([0..2, 5..7]), other.slice([0..2, 5..7]));
+        assert!(late > 1e-3, "step 5 did not change the output");
+    }
+}
