@@ -403,6 +403,10 @@ mod tests {
             parts.push(model.forward_cached(tokens.clone().slice([0..2, t..t + 1]), &mut cache));
         }
         assert_eq!(cache.len(), 7);
+        // Keys and values are kept per token stream (batch x slots), per head, per step.
+        let (k, v) = cache.layer(1).unwrap();
+        assert_eq!(k.dims(), [2 * 3, 4, 7, 4]);
+        assert_eq!(v.dims(), [2 * 3, 4, 7, 4]);
         let incremental = Tensor::cat(parts, 1);
         let diff = max_abs_diff(full.clone(), incremental);
         assert!(diff < 1e-4, "max abs diff {diff}");

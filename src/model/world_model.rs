@@ -698,7 +698,8 @@ impl WorldModel {
         }
     }
 
-    /// One imagined step: the current latents with `actions` go through the transformer (only
+    /// One imagined step (run it on `model.valid()`, where dropout is off and no graph is
+    /// recorded): the current latents with `actions` go through the transformer (only
     /// this step's tokens are projected; earlier steps come from the cache), reward and
     /// termination are read from the new hidden state, and the next latents are sampled from its
     /// prior. `state` moves to the next step.
@@ -914,6 +915,34 @@ pub(crate) mod tests {
             assert_eq!(step.hidden.dims(), [b, 1, n, cfg.d_model]);
             assert_eq!(state.len(), 4);
         }
+    }
+
+    #[test]
+    fn inputs_that_do_not_fit_the_modules_are_refused() {
+        let device = Device::flex();
+        let model = tiny_config(ModuleSelection::Visual).init(&device);
+        let both = random_batch(&tiny_config(ModuleSelection::Both), 2, 3, &device);
+        let err = model.check_batch(&both).unwrap_err();
+        assert!(err.to_string().contains("object module is off"), "{err}");
+
+        let model = tiny_config(ModuleSelection::Both).init(&device);
+        let mut short = random_batch(&tiny_config(ModuleSelection::Both), 2, 1, &device);
+        assert!(
+            model.check_batch(&short).is_err(),
+            "one step gives no KL target"
+        );
+        short.observation.frames = None;
+        assert!(model.check_observation(&short.observation).is_err());
+        let mut wrong_k = random_batch(&tiny_config(ModuleSelection::Both), 2, 3, &device);
+        wrong_k.observation.objects = Some(Tensor::zeros([2, 3, 5, 6], &device));
+        let err = model.check_batch(&wrong_k).unwrap_err();
+        assert!(
+            err.to_string().contains("objects are [2, 3, 5, 6]"),
+            "{err}"
+        );
+        model
+            .check_batch(&random_batch(model.config(), 2, 3, &device))
+            .unwrap();
     }
 
     #[test]
