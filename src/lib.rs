@@ -1,12 +1,13 @@
 //! octorm: object-centric model-based reinforcement learning (OC-STORM) in Rust.
 //!
-//! Data flows one way: [`env`] → objects → replay → world model → imagination → actor-critic
-//! → [`env`]. The binary is a thin layer over [`cli`].
+//! Data flows one way: [`env`] → objects → [`replay`] → [`model`] (world model, imagination)
+//! → actor-critic → [`env`]. The binary is a thin layer over [`cli`].
 
 pub mod cli;
 pub mod commands;
 pub mod config;
 pub mod device;
 pub mod env;
+pub mod model;
 pub mod replay;
 pub mod video;
