@@ -3,6 +3,7 @@
 //! Data flows one way: [`env`] → objects → [`replay`] → [`model`] (world model, imagination)
 //! → actor-critic → [`env`]. The binary is a thin layer over [`cli`].
 
+pub mod agent;
 pub mod cli;
 pub mod commands;
 pub mod config;

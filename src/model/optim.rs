@@ -146,6 +146,47 @@ impl WorldModelOptimizer {
     }
 }
 
+/// Adam with global-norm gradient clipping, for any module (the actor-critic's update uses
+/// it with lr 3e-5, eps 1e-5, clip 100).
+#[derive(Clone)]
+pub struct ClippedAdam {
+    optim: ModuleOptimizer,
+    lr: f64,
+    max_grad_norm: f32,
+}
+
+impl ClippedAdam {
+    pub fn new(lr: f64, eps: f32, beta1: f32, beta2: f32, max_grad_norm: f32) -> Self {
+        Self {
+            optim: AdamConfig::new()
+                .with_beta_1(beta1)
+                .with_beta_2(beta2)
+                .with_epsilon(eps)
+                .init(),
+            lr,
+            max_grad_norm,
+        }
+    }
+
+    /// Backpropagates `loss`, clips the gradients of `module` by global norm and applies Adam.
+    /// Returns the updated module and the norm before clipping.
+    pub fn apply<M: Module>(&mut self, module: M, loss: Tensor<1>) -> (M, f32) {
+        let grads = GradientsParams::from_grads(loss.backward(), &module);
+        let (grads, norm) = clip_grad_norm(&module, grads, self.max_grad_norm);
+        (self.optim.step(self.lr, module, grads), norm)
+    }
+
+    /// The optimiser's state (moments, step counts) for checkpoints.
+    pub fn optimizer(&self) -> &ModuleOptimizer {
+        &self.optim
+    }
+
+    /// Replaces the optimiser's state (from a checkpoint).
+    pub fn set_optimizer(&mut self, optim: ModuleOptimizer) {
+        self.optim = optim;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

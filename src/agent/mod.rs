@@ -1,0 +1,387 @@
+//! The DreamerV3-style actor-critic (SPEC.md section 4), trained only on imagined trajectories.
+//!
+//! - [`policy`]: action distributions (categorical for Atari, independent keys for Hollow
+//!   Knight): sampling, log-probabilities, entropy.
+//! - [`returns`]: λ-returns and the percentile return normaliser.
+//! - this module: the actor and critic networks, the slow critic and the update.
+
+pub mod policy;
+pub mod returns;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::nn::{Initializer, Linear, LinearConfig};
+use burn::tensor::{Device, Int, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::model::layers::Mlp;
+use crate::model::losses::TwoHot;
+use crate::model::optim::ClippedAdam;
+use policy::PolicyKind;
+use returns::{ReturnNormalizer, lambda_return};
+
+/// Sizes and hyperparameters of the actor-critic (paper values by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentConfig {
+    /// Width of the world-model features the networks read.
+    pub feature_dim: usize,
+    pub policy: PolicyKind,
+    pub hidden: usize,
+    pub layers: usize,
+    pub critic_bins: usize,
+    /// Range of the critic's two-hot bins, in symlog space.
+    pub critic_low: f32,
+    pub critic_high: f32,
+    pub gamma: f32,
+    pub lambda: f32,
+    pub entropy_coef: f32,
+    pub lr: f64,
+    pub adam_eps: f32,
+    pub grad_clip: f32,
+    pub slow_critic_decay: f32,
+    pub return_norm_decay: f32,
+    pub return_percentile_low: f32,
+    pub return_percentile_high: f32,
+}
+
+impl AgentConfig {
+    /// The paper's actor-critic over `feature_dim` features.
+    pub fn paper(feature_dim: usize, policy: PolicyKind) -> Self {
+        Self {
+            feature_dim,
+            policy,
+            hidden: 512,
+            layers: 3,
+            critic_bins: 255,
+            critic_low: -20.0,
+            critic_high: 20.0,
+            gamma: 0.985,
+            lambda: 0.95,
+            entropy_coef: 1e-3,
+            lr: 3e-5,
+            adam_eps: 1e-5,
+            grad_clip: 100.0,
+            slow_critic_decay: 0.98,
+            return_norm_decay: 0.99,
+            return_percentile_low: 0.05,
+            return_percentile_high: 0.95,
+        }
+    }
+
+    pub fn two_hot(&self) -> TwoHot {
+        TwoHot::new(self.critic_bins, self.critic_low, self.critic_high)
+    }
+
+    /// Builds actor, critic and slow critic (a copy of the critic).
+    pub fn init(&self, device: &Device) -> ActorCritic {
+        let mut widths = vec![self.feature_dim];
+        widths.extend(std::iter::repeat_n(self.hidden, self.layers));
+        let actor = Head {
+            body: Mlp::new(&widths, device),
+            out: LinearConfig::new(self.hidden, self.policy.num_logits()).init(device),
+        };
+        // DreamerV3 starts the critic at zero value: its output layer starts at zero.
+        let critic = Head {
+            body: Mlp::new(&widths, device),
+            out: LinearConfig::new(self.hidden, self.critic_bins)
+                .with_initializer(Initializer::Zeros)
+                .init(device),
+        };
+        ActorCritic {
+            slow_critic: critic.clone().no_grad(),
+            actor,
+            critic,
+        }
+    }
+}
+
+/// An MLP with an output layer.
+#[derive(Module, Debug)]
+pub struct Head {
+    body: Mlp,
+    out: Linear,
+}
+
+impl Head {
+    /// # Shapes
+    /// - `x`: `[..., feature_dim]`
+    /// - output: `[..., outputs]`
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        self.out.forward(self.body.forward(x))
+    }
+}
+
+/// Actor, critic and the slow critic that regularises the critic.
+#[derive(Module, Debug)]
+pub struct ActorCritic {
+    pub actor: Head,
+    pub critic: Head,
+    pub slow_critic: Head,
+}
+
+/// Imagined trajectories, as the update takes them.
+#[derive(Debug, Clone)]
+pub struct Trajectories {
+    /// `[batch, horizon + 1, feature_dim]`: features of every imagined state, the last one
+    /// only for bootstrapping.
+    pub features: Tensor<3>,
+    /// `[batch, horizon]` (Discrete) actions taken from each state, or `[batch, horizon, keys]`
+    /// 0/1 key states (MultiBinary) flattened as `[batch, horizon * keys]`.
+    pub actions: Tensor<2, Int>,
+    /// `[batch, horizon]` predicted rewards of each step.
+    pub rewards: Tensor<2>,
+    /// `[batch, horizon]` 1 where the step is predicted to continue, 0 where it terminates.
+    pub continues: Tensor<2>,
+}
+
+/// What one actor-critic update reports (metric names as logged).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentStats {
+    pub values: Vec<(&'static str, f32)>,
+}
+
+impl AgentStats {
+    pub fn get(&self, name: &str) -> Option<f32> {
+        self.values.iter().find(|(n, _)| *n == name).map(|p| p.1)
+    }
+}
+
+/// The actor-critic's training state: networks, optimiser and return normaliser.
+pub struct Agent {
+    pub config: AgentConfig,
+    pub nets: ActorCritic,
+    pub optim: ClippedAdam,
+    pub normalizer: ReturnNormalizer,
+}
+
+impl Agent {
+    /// A fresh agent on `device` (an autodiff device for training).
+    pub fn new(config: AgentConfig, device: &Device) -> Self {
+        Self {
+            nets: config.init(device),
+            optim: ClippedAdam::new(config.lr, config.adam_eps, 0.9, 0.999, config.grad_clip),
+            normalizer: ReturnNormalizer::new(
+                config.return_norm_decay,
+                config.return_percentile_low,
+                config.return_percentile_high,
+            ),
+            config,
+        }
+    }
+
+    /// Value estimates, `[..]` from features `[.., feature_dim]`, through `head`.
+    fn values<const D: usize, const E: usize>(&self, head: &Head, features: Tensor<D>) -> Tensor<E> {
+        let dims = features.dims();
+        let n: usize = dims[..D - 1].iter().product();
+        let logits = head.forward(features).reshape([n, self.config.critic_bins]);
+        let mut out = [0usize; E];
+        out.copy_from_slice(&dims[..D - 1]);
+        self.config.two_hot().decode(logits).reshape(out)
+    }
+
+    /// Logits of the policy at `features`.
+    ///
+    /// # Shapes
+    /// - `features`: `[n, feature_dim]`
+    /// - output: `[n, num_logits]`
+    pub fn policy_logits(&self, features: Tensor<2>) -> Tensor<2> {
+        self.nets.actor.forward(features)
+    }
+
+    /// One update of actor and critic on imagined trajectories (SPEC.md section 4):
+    /// λ-returns from the critic, REINFORCE with percentile-normalised advantages and an entropy
+    /// bonus, two-hot critic regression to the returns and to the slow critic, global-norm
+    /// clipping, Adam, then the slow critic's EMA step.
+    pub fn update(&mut self, traj: &Trajectories) -> AgentStats {
+        let cfg = &self.config;
+        let [b, l1, f] = traj.features.dims();
+        let l = l1 - 1;
+        let features = traj.features.clone().detach();
+
+        let values: Tensor<2> = self.values(&self.nets.critic, features.clone());
+        let slow_values: Tensor<2> = self.values(&self.nets.slow_critic, features.clone());
+        let returns = lambda_return(
+            traj.rewards.clone(),
+            traj.continues.clone(),
+            values.clone().detach(),
+            cfg.gamma,
+            cfg.lambda,
+        );
+        let scale = self.normalizer.update(&returns);
+        let baseline = values.clone().slice([0..b, 0..l]).detach();
+        let advantages = (returns.clone() - baseline).div_scalar(scale).detach();
+
+        let states = features.slice([0..b, 0..l, 0..f]).reshape([b * l, f]);
+        let logits = self.nets.actor.forward(states.clone());
+        let log_probs = cfg.policy.log_prob(logits.clone(), traj.actions.clone(), b * l);
+        let entropy = cfg.policy.entropy(logits).mean();
+        let policy_loss = (log_probs * advantages.clone().reshape([b * l]))
+            .mean()
+            .neg();
+
+        let critic_logits = self.nets.critic.forward(states);
+        let two_hot = cfg.two_hot();
+        let value_loss = two_hot.loss(
+            critic_logits.clone(),
+            returns.clone().detach().reshape([b * l]),
+        );
+        let slow_loss = two_hot.loss(
+            critic_logits,
+            slow_values.slice([0..b, 0..l]).detach().reshape([b * l]),
+        );
+        let loss = policy_loss.clone() + value_loss.clone() + slow_loss.clone()
+            - entropy.clone().mul_scalar(cfg.entropy_coef).reshape([1]);
+
+        let host = Tensor::cat(
+            vec![
+                loss.clone().detach(),
+                policy_loss.detach(),
+                value_loss.detach(),
+                slow_loss.detach(),
+                entropy.detach().reshape([1]),
+                returns.clone().mean().reshape([1]).detach(),
+                advantages.abs().mean().reshape([1]),
+                traj.rewards.clone().mean().reshape([1]).detach(),
+            ],
+            0,
+        )
+        .into_data()
+        .convert::<f32>()
+        .to_vec::<f32>()
+        .expect("f32 scalars");
+
+        // burn's optimiser takes the module by value; the clone shares the parameter tensors.
+        let (mut nets, grad_norm) = self.optim.apply(self.nets.clone(), loss);
+        nets.slow_critic = ema(nets.slow_critic, &nets.critic, self.config.slow_critic_decay);
+        self.nets = nets;
+
+        let names = [
+            "actor_critic/total_loss",
+            "actor/policy_loss",
+            "critic/value_loss",
+            "critic/slow_critic_loss",
+            "actor/entropy",
+            "actor_critic/lambda_return_mean",
+            "actor/advantage_abs_mean",
+            "imagination/reward_mean",
+        ];
+        let mut values: Vec<(&'static str, f32)> = names.into_iter().zip(host).collect();
+        values.push(("actor_critic/return_scale", scale));
+        values.push(("actor_critic/grad_norm", grad_norm));
+        AgentStats { values }
+    }
+}
+
+struct Collect(Vec<Tensor<1>>);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(param.val().detach().flatten(0, D - 1));
+    }
+}
+
+struct Blend {
+    fast: std::vec::IntoIter<Tensor<1>>,
+    decay: f32,
+}
+
+impl ModuleMapper for Blend {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let fast = self.fast.next().expect("same module structure");
+        let decay = self.decay;
+        param.map(|slow| {
+            let shape = slow.shape();
+            (slow.detach().mul_scalar(decay) + fast.reshape(shape).mul_scalar(1.0 - decay))
+                .detach()
+        })
+    }
+}
+
+/// `slow <- decay * slow + (1 - decay) * fast`, parameter by parameter.
+pub fn ema(slow: Head, fast: &Head, decay: f32) -> Head {
+    let mut collect = Collect(Vec::new());
+    fast.visit(&mut collect);
+    slow.map(&mut Blend {
+        fast: collect.0.into_iter(),
+        decay,
+    })
+    .no_grad()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Distribution, TensorData};
+
+    fn tiny(policy: PolicyKind) -> AgentConfig {
+        AgentConfig {
+            hidden: 16,
+            layers: 2,
+            critic_bins: 15,
+            ..AgentConfig::paper(6, policy)
+        }
+    }
+
+    #[test]
+    fn slow_critic_is_an_ema_of_the_critic() {
+        let device = Device::flex();
+        let cfg = tiny(PolicyKind::Categorical(3));
+        let nets = cfg.init(&device);
+        let other = cfg.init(&device).critic;
+        let x = Tensor::<2>::random([4, 6], Distribution::Default, &device);
+        let slow = ema(nets.slow_critic.clone(), &other, 0.98);
+        let mut a = Collect(Vec::new());
+        slow.visit(&mut a);
+        let mut s0 = Collect(Vec::new());
+        nets.slow_critic.visit(&mut s0);
+        let mut f = Collect(Vec::new());
+        other.visit(&mut f);
+        for ((got, s), f) in a.0.into_iter().zip(s0.0).zip(f.0) {
+            let want = s.mul_scalar(0.98) + f.mul_scalar(0.02);
+            let diff: f32 = (got - want).abs().max().into_scalar();
+            assert!(diff < 1e-6, "{diff}");
+        }
+        let _ = slow.forward(x);
+    }
+
+    #[test]
+    fn an_update_improves_the_critic_and_reports_every_metric() {
+        let device = Device::flex().autodiff();
+        let cfg = AgentConfig {
+            lr: 1e-3,
+            ..tiny(PolicyKind::Categorical(3))
+        };
+        let mut agent = Agent::new(cfg, &device);
+        let (b, l) = (8, 5);
+        let traj = Trajectories {
+            features: Tensor::random([b, l + 1, 6], Distribution::Default, &device),
+            actions: Tensor::from_data(
+                TensorData::new((0..b * l).map(|i| (i % 3) as i64).collect(), [b, l]),
+                &device,
+            ),
+            rewards: Tensor::ones([b, l], &device),
+            continues: Tensor::ones([b, l], &device),
+        };
+        let first = agent.update(&traj);
+        for _ in 0..30 {
+            agent.update(&traj);
+        }
+        let last = agent.update(&traj);
+        for name in [
+            "actor/policy_loss",
+            "critic/value_loss",
+            "actor/entropy",
+            "actor_critic/return_scale",
+            "actor_critic/grad_norm",
+        ] {
+            assert!(first.get(name).is_some_and(f32::is_finite), "{name}: {first:?}");
+        }
+        let (v0, v1) = (
+            first.get("critic/value_loss").unwrap(),
+            last.get("critic/value_loss").unwrap(),
+        );
+        assert!(v1 < v0, "critic loss should fall: {v0} -> {v1}");
+        // Entropy of 3 uniform actions is ln 3.
+        let e = first.get("actor/entropy").unwrap();
+        assert!((e - 3f32.ln()).abs() < 0.2, "{e}");
+    }
+}

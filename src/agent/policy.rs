@@ -1,0 +1,206 @@
+//! Action distributions over actor logits: a categorical over a discrete action set (Atari),
+//! or independent Bernoulli keys (Hollow Knight's W A S D J K L I), whose entropy is the sum of
+//! the keys' entropies.
+
+use burn::tensor::activation::{log_sigmoid, log_softmax, softmax};
+use burn::tensor::{Distribution, Int, Tensor};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Which distribution the actor's logits parameterise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PolicyKind {
+    /// One of `n` actions.
+    Categorical(usize),
+    /// `n` independent keys.
+    MultiBinary(usize),
+}
+
+impl PolicyKind {
+    /// Logits the actor outputs.
+    pub fn num_logits(&self) -> usize {
+        match *self {
+            PolicyKind::Categorical(n) | PolicyKind::MultiBinary(n) => n,
+        }
+    }
+
+    /// Log-probability of `actions` under `logits`.
+    ///
+    /// # Shapes
+    /// - `logits`: `[n, num_logits]`
+    /// - `actions`: any shape with `n` (Categorical) or `n * keys` (MultiBinary, 0/1) elements
+    /// - output: `[n]`
+    pub fn log_prob(&self, logits: Tensor<2>, actions: Tensor<2, Int>, n: usize) -> Tensor<1> {
+        match *self {
+            PolicyKind::Categorical(_) => log_softmax(logits, 1)
+                .gather(1, actions.reshape([n, 1]))
+                .reshape([n]),
+            PolicyKind::MultiBinary(keys) => {
+                let a = actions.reshape([n, keys]).float();
+                // log p = a log σ(x) + (1 - a) log σ(-x)
+                let lp = a.clone() * log_sigmoid(logits.clone())
+                    + (a.neg() + 1.0) * log_sigmoid(logits.neg());
+                lp.sum_dim(1).reshape([n])
+            }
+        }
+    }
+
+    /// Entropy of the distribution at each row.
+    ///
+    /// # Shapes
+    /// - `logits`: `[n, num_logits]`
+    /// - output: `[n]`
+    pub fn entropy(&self, logits: Tensor<2>) -> Tensor<1> {
+        let [n, _] = logits.dims();
+        match *self {
+            PolicyKind::Categorical(_) => {
+                let logp = log_softmax(logits, 1);
+                (logp.clone().exp() * logp).sum_dim(1).neg().reshape([n])
+            }
+            PolicyKind::MultiBinary(_) => {
+                let lp = log_sigmoid(logits.clone());
+                let lq = log_sigmoid(logits.neg());
+                (lp.clone().exp() * lp + lq.clone().exp() * lq)
+                    .sum_dim(1)
+                    .neg()
+                    .reshape([n])
+            }
+        }
+    }
+
+    /// Samples actions on the device: Gumbel-max for the categorical, a uniform threshold per
+    /// key for the Bernoulli keys.
+    ///
+    /// # Shapes
+    /// - `logits`: `[n, num_logits]`
+    /// - output: `[n]` (Categorical) or `[n, keys]` (MultiBinary), flattened to `[n, 1]` /
+    ///   `[n, keys]`
+    pub fn sample(&self, logits: Tensor<2>) -> Tensor<2, Int> {
+        let [n, k] = logits.dims();
+        let device = logits.device();
+        let u = Tensor::<2>::random([n, k], Distribution::Uniform(1e-6, 1.0 - 1e-6), &device);
+        match *self {
+            PolicyKind::Categorical(_) => {
+                let gumbel = u.log().neg().log().neg();
+                (logits + gumbel).argmax(1)
+            }
+            PolicyKind::MultiBinary(_) => {
+                let p = burn::tensor::activation::sigmoid(logits);
+                u.lower(p).int()
+            }
+        }
+    }
+
+    /// Samples one action on the host from one row of logits (acting in the environment);
+    /// `greedy` takes the mode. Returns the action index (Categorical) or a key bitmask.
+    pub fn sample_host(&self, logits: &[f32], greedy: bool, rng: &mut impl Rng) -> u64 {
+        match *self {
+            PolicyKind::Categorical(_) => {
+                if greedy {
+                    return argmax(logits) as u64;
+                }
+                let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let w: Vec<f64> = logits.iter().map(|&l| f64::from(l - max).exp()).collect();
+                let mut u = rng.random::<f64>() * w.iter().sum::<f64>();
+                for (i, wi) in w.iter().enumerate() {
+                    u -= wi;
+                    if u < 0.0 {
+                        return i as u64;
+                    }
+                }
+                (w.len() - 1) as u64
+            }
+            PolicyKind::MultiBinary(_) => {
+                let mut mask = 0u64;
+                for (i, &l) in logits.iter().enumerate() {
+                    let p = 1.0 / (1.0 + (-f64::from(l)).exp());
+                    let on = if greedy { p > 0.5 } else { rng.random::<f64>() < p };
+                    mask |= u64::from(on) << i;
+                }
+                mask
+            }
+        }
+    }
+
+    /// Action probabilities (Categorical) or key probabilities (MultiBinary).
+    pub fn probs(&self, logits: Tensor<2>) -> Tensor<2> {
+        match *self {
+            PolicyKind::Categorical(_) => softmax(logits, 1),
+            PolicyKind::MultiBinary(_) => burn::tensor::activation::sigmoid(logits),
+        }
+    }
+}
+
+fn argmax(v: &[f32]) -> usize {
+    v.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (i, &x)| if x > best.1 { (i, x) } else { best })
+        .0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, TensorData};
+    use rand::SeedableRng;
+
+    fn close(a: Tensor<1>, b: &[f32]) {
+        let a = a.into_data().to_vec::<f32>().unwrap();
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn multi_binary_log_prob_and_entropy_by_hand() {
+        let device = Device::flex();
+        // Two keys with p = σ(0) = 0.5 and σ(ln 3) = 0.75.
+        let logits = Tensor::<2>::from_data(TensorData::new(vec![0.0, 3f32.ln()], [1, 2]), &device);
+        let pk = PolicyKind::MultiBinary(2);
+        let on_off = Tensor::<2, Int>::from_data(TensorData::new(vec![1i64, 0], [1, 2]), &device);
+        close(pk.log_prob(logits.clone(), on_off, 1), &[(0.5f32 * 0.25).ln()]);
+        let h = |p: f32| -(p * p.ln() + (1.0 - p) * (1.0 - p).ln());
+        close(pk.entropy(logits), &[h(0.5) + h(0.75)]);
+    }
+
+    #[test]
+    fn categorical_log_prob_and_entropy_by_hand() {
+        let device = Device::flex();
+        let logits = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0, 0.0, 2f32.ln(), 0.0, 0.0, 0.0], [2, 3]),
+            &device,
+        );
+        let pk = PolicyKind::Categorical(3);
+        let a = Tensor::<2, Int>::from_data(TensorData::new(vec![2i64, 0], [2, 1]), &device);
+        close(pk.log_prob(logits.clone(), a, 2), &[0.5f32.ln(), (1.0f32 / 3.0).ln()]);
+        let h1 = -(2.0 * 0.25 * 0.25f32.ln() + 0.5 * 0.5f32.ln());
+        close(pk.entropy(logits), &[h1, 3f32.ln()]);
+    }
+
+    #[test]
+    fn sampling_follows_the_probabilities() {
+        let device = Device::flex();
+        let logits = Tensor::<2>::from_data(
+            TensorData::new([0.0f32, 3f32.ln()].repeat(4000), [4000, 2]),
+            &device,
+        );
+        let a: Vec<i64> = PolicyKind::Categorical(2)
+            .sample(logits)
+            .into_data()
+            .convert::<i64>()
+            .to_vec()
+            .unwrap();
+        let ones = a.iter().filter(|&&x| x == 1).count() as f64 / 4000.0;
+        assert!((ones - 0.75).abs() < 0.03, "{ones}");
+
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let pk = PolicyKind::Categorical(2);
+        let n = (0..4000)
+            .filter(|_| pk.sample_host(&[0.0, 3f32.ln()], false, &mut rng) == 1)
+            .count();
+        assert!((n as f64 / 4000.0 - 0.75).abs() < 0.03);
+        assert_eq!(pk.sample_host(&[0.0, 3f32.ln()], true, &mut rng), 1);
+        let mb = PolicyKind::MultiBinary(3);
+        assert_eq!(mb.sample_host(&[5.0, -5.0, 5.0], true, &mut rng), 0b101);
+    }
+}
