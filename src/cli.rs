@@ -23,6 +23,12 @@ pub enum Command {
     Env(EnvArgs),
     /// List the compute backends built into this binary and check that one works.
     Devices(DevicesArgs),
+    /// Make an annotation set: collect frames, propose masks from colour rules, write overlays
+    /// to check; hand-edited masks are kept on re-runs.
+    Annotate(AnnotateArgs),
+    /// Run the configured object extractor over an episode: overlay GIF and per-object
+    /// coverage, to check tracking before training.
+    Extract(ExtractArgs),
 }
 
 /// The config file and its overrides, shared by every command that reads a config.
@@ -52,6 +58,52 @@ pub struct EnvArgs {
     /// Write the last observation as a PNG, with its 64x64 visual input beside it.
     #[arg(long, value_name = "FILE")]
     pub png: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct AnnotateArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Output directory (default: the config's objects.annotations).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Frames to annotate.
+    #[arg(long, default_value_t = 6)]
+    pub frames: usize,
+    /// Episodes to spread the frames over.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: usize,
+    /// Agent steps between collected frames.
+    #[arg(long, default_value_t = 40)]
+    pub stride: usize,
+    /// Seed for the environment and the policy.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// How actions are chosen while collecting.
+    #[arg(long, value_enum, default_value_t = commands::annotate::Policy::Random)]
+    pub policy: commands::annotate::Policy,
+    /// Collect new frames even where frames exist (hand-edited masks and their frames stay).
+    #[arg(long)]
+    pub recollect: bool,
+    /// Print every colour in the frames with its pixel count, components and extent (for
+    /// writing rules).
+    #[arg(long)]
+    pub colors: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ExtractArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Agent steps to run (random actions, resetting at episode ends).
+    #[arg(long, default_value_t = 500)]
+    pub steps: u64,
+    /// Output directory for extract.gif.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Seed for the environment and the random actions.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(Debug, Args)]
@@ -88,5 +140,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Env(args) => commands::env::run(args),
         Command::Devices(args) => commands::devices::run(args),
+        Command::Annotate(args) => commands::annotate::run(args),
+        Command::Extract(args) => commands::extract::run(args),
     }
 }

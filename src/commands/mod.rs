@@ -1,4 +1,6 @@
 //! One module per subcommand, each a function from parsed arguments to a result.
 
+pub mod annotate;
 pub mod devices;
 pub mod env;
+pub mod extract;

@@ -1,0 +1,173 @@
+//! Object features: K vectors per frame, prompted by a few annotated frames (SPEC.md sections
+//! 2 and 6).
+//!
+//! An [`ObjectExtractor`] is built from an [`AnnotationSet`] (frames, masks and `objects.toml`,
+//! Cutie's layout), reset at each episode start, and turns every frame into K feature vectors of
+//! a dimension known up front, plus presence flags. A lost object's vector is all zeros, which is
+//! what the world model is trained to read as "absent".
+//!
+//! Extractors: [`builtin::BuiltinExtractor`] (pure Rust, no model file, the default). The ONNX
+//! extractors (Cutie, SAM2) will sit behind the same trait.
+
+pub mod annotation;
+pub mod builtin;
+pub mod draw;
+pub mod rules;
+pub mod segment;
+
+pub use annotation::{AnnotatedFrame, AnnotationError, AnnotationSet, Mask, ObjectsFile};
+pub use builtin::{BuiltinConfig, BuiltinExtractor};
+pub use rules::{ColorRule, Keep};
+
+use crate::config::{ExtractorKind, ObjectsSection};
+use crate::env::Frame;
+use std::path::{Path, PathBuf};
+
+/// An axis-aligned box in frame pixels, `x1`/`y1` exclusive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BoundingBox {
+    pub x0: usize,
+    pub y0: usize,
+    pub x1: usize,
+    pub y1: usize,
+}
+
+/// What an extractor saw in one frame.
+///
+/// # Shapes
+/// - `features`: `[num_objects, feature_dim]`, row-major; a row is all zeros when the object is
+///   absent.
+/// - `present`, `boxes`, `centroids`: `[num_objects]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectFrame {
+    pub feature_dim: usize,
+    pub features: Vec<f32>,
+    pub present: Vec<bool>,
+    /// Where each present object is, for overlays; `None` when absent.
+    pub boxes: Vec<Option<BoundingBox>>,
+    /// Each present object's pixel centroid `(x, y)`; `None` when absent.
+    pub centroids: Vec<Option<(f32, f32)>>,
+}
+
+impl ObjectFrame {
+    pub fn new(num_objects: usize, feature_dim: usize) -> Self {
+        Self {
+            feature_dim,
+            features: vec![0.0; num_objects * feature_dim],
+            present: vec![false; num_objects],
+            boxes: vec![None; num_objects],
+            centroids: vec![None; num_objects],
+        }
+    }
+
+    pub fn num_objects(&self) -> usize {
+        self.present.len()
+    }
+
+    /// Object `k`'s feature vector, `[feature_dim]`.
+    pub fn feature(&self, k: usize) -> &[f32] {
+        &self.features[k * self.feature_dim..(k + 1) * self.feature_dim]
+    }
+}
+
+/// Turns frames into K object feature vectors.
+pub trait ObjectExtractor {
+    /// K, in the annotation set's id order.
+    fn names(&self) -> &[String];
+    /// Length of every object's feature vector.
+    fn feature_dim(&self) -> usize;
+    /// Forgets all tracking state; call at every episode start.
+    fn reset(&mut self);
+    /// Features for `frame`, which must have the annotation set's resolution.
+    fn extract(&mut self, frame: &Frame) -> Result<ObjectFrame, ExtractError>;
+    /// One line for logs.
+    fn describe(&self) -> String;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExtractError {
+    #[error("frame is {got_w}x{got_h} (WxH) but the annotation set was made at {want_w}x{want_h}")]
+    FrameSize {
+        got_w: usize,
+        got_h: usize,
+        want_w: usize,
+        want_h: usize,
+    },
+}
+
+/// Errors building an extractor from the `[objects]` config section.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(
+        "objects.extractor = \"builtin\" needs an annotation set: set objects.annotations = \"annotations/<domain>/<task>\" (make one with `octorm annotate`)"
+    )]
+    NoAnnotations,
+    #[error("cannot load the annotation set {}", path.display())]
+    Annotations {
+        path: PathBuf,
+        #[source]
+        source: AnnotationError,
+    },
+    #[error(transparent)]
+    Builtin(#[from] builtin::BuiltinError),
+    #[error(
+        "the config names objects [{}] but the annotation set {} names [{}]; they must be the same, in the same order",
+        config.join(", "), path.display(), set.join(", ")
+    )]
+    NamesDiffer {
+        path: PathBuf,
+        config: Vec<String>,
+        set: Vec<String>,
+    },
+}
+
+/// Where an annotation set path from a config points: relative paths are tried against the
+/// working directory, then against the source tree octorm was built from, so the shipped
+/// configs find the shipped annotation sets when run from elsewhere in a checkout or after
+/// `cargo install` on the same machine.
+pub fn resolve_annotations(path: &Path) -> PathBuf {
+    if path.is_absolute() || path.exists() {
+        return path.to_path_buf();
+    }
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join(path);
+    if shipped.exists() {
+        shipped
+    } else {
+        path.to_path_buf()
+    }
+}
+
+/// Builds the extractor the config chooses; `None` for `extractor = "none"`. The annotation set
+/// is loaded and validated here (not when the config is parsed), so configs stay loadable on
+/// machines without the annotations.
+pub fn build(section: &ObjectsSection) -> Result<Option<Box<dyn ObjectExtractor>>, BuildError> {
+    match section.extractor {
+        ExtractorKind::None => Ok(None),
+        ExtractorKind::Builtin => {
+            let set = load_for(section)?;
+            let extractor = BuiltinExtractor::new(&set, &BuiltinConfig::default())?;
+            Ok(Some(Box::new(extractor)))
+        }
+    }
+}
+
+/// Loads the config's annotation set and checks that it names the config's objects.
+pub fn load_for(section: &ObjectsSection) -> Result<AnnotationSet, BuildError> {
+    let path = section
+        .annotations
+        .as_deref()
+        .ok_or(BuildError::NoAnnotations)?;
+    let path = resolve_annotations(path);
+    let set = AnnotationSet::load(&path).map_err(|source| BuildError::Annotations {
+        path: path.clone(),
+        source,
+    })?;
+    if !section.names.is_empty() && set.names() != section.names.as_slice() {
+        return Err(BuildError::NamesDiffer {
+            path,
+            config: section.names.clone(),
+            set: set.names().to_vec(),
+        });
+    }
+    Ok(set)
+}
