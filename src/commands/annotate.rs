@@ -161,20 +161,22 @@ pub fn run(args: AnnotateArgs) -> anyhow::Result<ExitCode> {
     }
     meta.generated = generated;
     meta.made_with = format!(
-        "octorm annotate --config {} --frames {} --episodes {} --stride {} --seed {} --policy {:?} (masks from the colour rules below{})",
+        "octorm annotate --config {} --frames {} --episodes {} --stride {} --seed {} --policy {} (masks from the colour rules below{})",
         args.config.config,
         args.frames,
         args.episodes,
         args.stride,
         args.seed,
-        args.policy,
+        match args.policy {
+            Policy::Random => "random",
+            Policy::Cycle => "cycle",
+        },
         if kept_edited > 0 {
             format!("; {kept_edited} edited by hand")
         } else {
             String::new()
         }
-    )
-    .to_lowercase();
+    );
     let set = AnnotationSet {
         dir: out.clone(),
         meta,

@@ -575,3 +575,98 @@ impl ObjectExtractor for BuiltinExtractor {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::objects::annotation::{AnnotatedFrame, Mask, ObjectsFile};
+
+    const W: usize = 64;
+    const H: usize = 48;
+
+    /// White 4x4 squares with top-left corners `at`, on black; mask ids in order.
+    fn scene(at: &[(usize, usize)]) -> (Frame, Mask) {
+        let mut f = Frame::new(W, H);
+        let mut m = Mask::new(W, H);
+        for (i, &(x0, y0)) in at.iter().enumerate() {
+            for y in y0..y0 + 4 {
+                for x in x0..x0 + 4 {
+                    f.data[(y * W + x) * 3..(y * W + x) * 3 + 3].copy_from_slice(&[255; 3]);
+                    m.data[y * W + x] = (i + 1) as u8;
+                }
+            }
+        }
+        (f, m)
+    }
+
+    fn twins() -> BuiltinExtractor {
+        let (frame, mask) = scene(&[(10, 20), (50, 20)]);
+        let set = AnnotationSet {
+            dir: Default::default(),
+            meta: ObjectsFile {
+                names: vec!["left".into(), "right".into()],
+                width: W,
+                height: H,
+                made_with: String::new(),
+                notes: String::new(),
+                rules: Default::default(),
+                generated: Default::default(),
+            },
+            frames: vec![AnnotatedFrame {
+                name: "00000".into(),
+                frame,
+                mask,
+            }],
+        };
+        BuiltinExtractor::new(&set, &BuiltinConfig::default()).unwrap()
+    }
+
+    fn x_of(out: &ObjectFrame, k: usize) -> Option<f32> {
+        out.centroids[k].map(|c| c.0)
+    }
+
+    #[test]
+    fn identical_objects_keep_their_identities() {
+        let mut ex = twins();
+        // They approach each other (without crossing), one vanishes and comes back: each
+        // object stays on its own square.
+        let mut lx = 10;
+        let mut rx = 50;
+        for t in 0..9 {
+            let shown: Vec<(usize, usize)> = if (5..8).contains(&t) {
+                vec![(lx, 20)]
+            } else {
+                vec![(lx, 20), (rx, 20)]
+            };
+            let (f, _) = scene(&shown);
+            let out = ex.extract(&f).unwrap();
+            assert_eq!(x_of(&out, 0), Some(lx as f32 + 1.5), "t={t}");
+            if (5..8).contains(&t) {
+                assert!(!out.present[1], "t={t}");
+                assert!(out.feature(1).iter().all(|&v| v == 0.0));
+            } else {
+                assert_eq!(x_of(&out, 1), Some(rx as f32 + 1.5), "t={t}");
+            }
+            lx += 2;
+            rx -= 2;
+        }
+    }
+
+    #[test]
+    fn a_row_of_more_identical_objects_than_names() {
+        let mut ex = twins();
+        // Five identical squares marching right by 3 pixels a frame: each object follows the
+        // square it started on and the rest are ignored.
+        let mut first = None;
+        for t in 0..8 {
+            let row: Vec<(usize, usize)> = (0..5).map(|i| (2 + 3 * t + i * 8, 20)).collect();
+            let (f, _) = scene(&row);
+            let out = ex.extract(&f).unwrap();
+            let pos = (x_of(&out, 0).unwrap(), x_of(&out, 1).unwrap());
+            let first = *first.get_or_insert(pos);
+            let shift = 3.0 * t as f32;
+            assert_eq!(pos, (first.0 + shift, first.1 + shift), "t={t}");
+        }
+        assert_ne!(first.unwrap().0, first.unwrap().1);
+    }
+}
