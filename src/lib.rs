@@ -1,7 +1,7 @@
 //! octorm: object-centric model-based reinforcement learning (OC-STORM) in Rust.
 //!
-//! Data flows one way: [`env`] → objects → [`replay`] → [`model`] (world model, imagination)
-//! → actor-critic → [`env`]. The binary is a thin layer over [`cli`].
+//! Data flows one way: [`env`] → [`objects`] → [`replay`] → [`model`] (world model,
+//! imagination) → [`agent`] (actor-critic) → [`env`]. The binary is a thin layer over [`cli`].
 
 pub mod agent;
 pub mod cli;
@@ -10,5 +10,6 @@ pub mod config;
 pub mod device;
 pub mod env;
 pub mod model;
+pub mod objects;
 pub mod replay;
 pub mod video;
