@@ -23,6 +23,11 @@ pub enum Command {
     Env(EnvArgs),
     /// List the compute backends built into this binary and check that one works.
     Devices(DevicesArgs),
+    /// Train an agent: world model and actor-critic, with metrics and checkpoints in a run
+    /// directory.
+    Train(TrainArgs),
+    /// Score a trained agent over full episodes; writes eval.json and optionally a GIF.
+    Eval(EvalArgs),
     /// Make an annotation set: collect frames, propose masks from colour rules, write overlays
     /// to check; hand-edited masks are kept on re-runs.
     Annotate(AnnotateArgs),
@@ -107,6 +112,51 @@ pub struct ExtractArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Config file: a path, or a shipped config such as `atari/pong.toml` (not with --resume,
+    /// which uses the run's own config).
+    #[arg(long, short, value_name = "FILE", required_unless_present = "resume")]
+    pub config: Option<String>,
+    /// Override a config value, e.g. `--set train.total_steps=5000` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+    /// Run directory (default: `<logging.run_root>/<config name>-<timestamp>`).
+    #[arg(long, value_name = "DIR", conflicts_with = "resume")]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in this directory from its latest checkpoint.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "overrides"])]
+    pub resume: Option<PathBuf>,
+    /// Test hook: make the world-model loss NaN at this train step.
+    #[arg(long, hide = true)]
+    pub inject_nan_at: Option<u64>,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A checkpoint directory, or a run directory (its latest checkpoint).
+    #[arg(long, value_name = "PATH")]
+    pub checkpoint: PathBuf,
+    /// Episodes to play (default: the config's eval.episodes).
+    #[arg(long)]
+    pub episodes: Option<u32>,
+    /// Seed of the first episode (default: the config's eval.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Take the most probable action instead of sampling.
+    #[arg(long)]
+    pub greedy: bool,
+    /// Write the first episode as an animated GIF, with object boxes.
+    #[arg(long, value_name = "FILE")]
+    pub video: Option<PathBuf>,
+    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+#[derive(Debug, Args)]
 pub struct DevicesArgs {
     /// Device to check: auto, flex, cuda, cuda:N or wgpu.
     #[arg(long, default_value = "auto")]
@@ -140,6 +190,8 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Env(args) => commands::env::run(args),
         Command::Devices(args) => commands::devices::run(args),
+        Command::Train(args) => commands::train::run(args),
+        Command::Eval(args) => commands::eval::run(args),
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Extract(args) => commands::extract::run(args),
     }

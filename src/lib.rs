@@ -12,4 +12,5 @@ pub mod env;
 pub mod model;
 pub mod objects;
 pub mod replay;
+pub mod train;
 pub mod video;

@@ -328,6 +328,126 @@ impl ReplayBuffer {
     }
 }
 
+const MAGIC: &[u8; 8] = b"OCTRPLY1";
+
+#[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug)]
+struct Header {
+    capacity: usize,
+    image_size: usize,
+    num_objects: usize,
+    obj_dim: usize,
+    precision: Precision,
+    oldest: usize,
+    len: usize,
+    pushed: u64,
+    episodes: u64,
+}
+
+impl ReplayBuffer {
+    /// Writes the buffer to `path` (a header, then the raw arrays).
+    pub fn save(&self, path: &std::path::Path) -> std::io::Result<()> {
+        use std::io::Write;
+        let c = &self.cfg;
+        let header = Header {
+            capacity: c.capacity,
+            image_size: c.image_size,
+            num_objects: c.num_objects,
+            obj_dim: c.obj_dim,
+            precision: c.precision,
+            oldest: self.oldest,
+            len: self.len,
+            pushed: self.pushed,
+            episodes: self.episodes,
+        };
+        let json = serde_json::to_vec(&header).expect("header serialises");
+        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+        w.write_all(MAGIC)?;
+        w.write_all(&(json.len() as u64).to_le_bytes())?;
+        w.write_all(&json)?;
+        w.write_all(&self.frames)?;
+        match &self.features {
+            Features::F16(v) => v.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?,
+            Features::F32(v) => v.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?,
+        }
+        let bools = |v: &[bool]| v.iter().map(|&b| u8::from(b)).collect::<Vec<u8>>();
+        w.write_all(&bools(&self.presence))?;
+        self.actions.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
+        self.rewards.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
+        w.write_all(&bools(&self.terminated))?;
+        w.write_all(&bools(&self.life_lost))?;
+        self.episode.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
+        w.into_inner().map_err(|e| e.into_error())?.sync_all()
+    }
+
+    /// Reads a buffer written by [`save`](Self::save); its layout must match `cfg` (sampling
+    /// settings may differ).
+    pub fn load(path: &std::path::Path, cfg: ReplayConfig) -> std::io::Result<Self> {
+        use std::io::{Error, ErrorKind, Read};
+        let bad = |why: String| Error::new(ErrorKind::InvalidData, why);
+        let mut r = std::io::BufReader::new(std::fs::File::open(path)?);
+        let mut magic = [0u8; 8];
+        r.read_exact(&mut magic)?;
+        if &magic != MAGIC {
+            return Err(bad("not an octorm replay buffer".into()));
+        }
+        let mut n = [0u8; 8];
+        r.read_exact(&mut n)?;
+        let mut json = vec![0u8; u64::from_le_bytes(n).min(1 << 20) as usize];
+        r.read_exact(&mut json)?;
+        let h: Header = serde_json::from_slice(&json).map_err(|e| bad(e.to_string()))?;
+        let expect = (cfg.capacity, cfg.image_size, cfg.num_objects, cfg.obj_dim, cfg.precision);
+        let got = (h.capacity, h.image_size, h.num_objects, h.obj_dim, h.precision);
+        if expect != got {
+            return Err(bad(format!(
+                "stored layout (capacity, image size, objects, feature dim, precision) {got:?} differs from the config's {expect:?}"
+            )));
+        }
+        let mut buf = Self::new(cfg);
+        r.read_exact(&mut buf.frames)?;
+        let mut read_vec = |bytes: usize| -> std::io::Result<Vec<u8>> {
+            let mut v = vec![0u8; bytes];
+            r.read_exact(&mut v)?;
+            Ok(v)
+        };
+        match &mut buf.features {
+            Features::F16(v) => {
+                let raw = read_vec(v.len() * 2)?;
+                for (o, c) in v.iter_mut().zip(raw.chunks_exact(2)) {
+                    *o = f16::from_le_bytes([c[0], c[1]]);
+                }
+            }
+            Features::F32(v) => {
+                let raw = read_vec(v.len() * 4)?;
+                for (o, c) in v.iter_mut().zip(raw.chunks_exact(4)) {
+                    *o = f32::from_le_bytes(c.try_into().expect("4 bytes"));
+                }
+            }
+        }
+        let n = buf.cfg.capacity;
+        let k = buf.cfg.num_objects;
+        buf.presence = read_vec(n * k)?.into_iter().map(|b| b != 0).collect();
+        buf.actions = read_vec(n * 4)?
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        buf.rewards = read_vec(n * 4)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
+        buf.terminated = read_vec(n)?.into_iter().map(|b| b != 0).collect();
+        buf.life_lost = read_vec(n)?.into_iter().map(|b| b != 0).collect();
+        buf.episode = read_vec(n * 8)?
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
+        buf.oldest = h.oldest;
+        buf.len = h.len;
+        buf.pushed = h.pushed;
+        buf.episodes = h.episodes;
+        Ok(buf)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -468,6 +588,24 @@ mod tests {
         let in_last = starts.iter().filter(|&&s| s >= 900).count() as f64 / 20_000.0;
         assert!((in_last - 91.0 / 991.0).abs() < 0.02, "{in_last}");
         assert!(starts.iter().all(|&s| s <= 990));
+    }
+
+    #[test]
+    fn save_load_round_trip_and_refuses_other_layouts() {
+        let mut buf = ReplayBuffer::new(cfg(4));
+        for n in 0..6 {
+            push(&mut buf, n, n % 3 == 0);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("replay.bin");
+        buf.save(&path).unwrap();
+        let back = ReplayBuffer::load(&path, cfg(4)).unwrap();
+        assert_eq!(back.gather(&[0], 4), buf.gather(&[0], 4));
+        assert_eq!((back.len(), back.total_pushed()), (4, 6));
+        assert!(ReplayBuffer::load(&path, cfg(5)).is_err());
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        assert!(ReplayBuffer::load(&path, cfg(4)).is_err(), "truncated file");
     }
 
     #[test]

@@ -3,4 +3,6 @@
 pub mod annotate;
 pub mod devices;
 pub mod env;
+pub mod eval;
+pub mod train;
 pub mod extract;

@@ -163,10 +163,11 @@ pub struct WorldModelSection {
     pub modules: Modules,
     pub object_categoricals: usize,
     pub object_classes: usize,
-    /// Width of the object encoder/decoder MLPs.
+    /// Width of the object encoder/decoder MLPs (encoder obj_dim -> hidden -> hidden -> embed,
+    /// decoder latent -> hidden x 3 -> obj_dim).
     pub object_hidden: usize,
-    pub object_encoder_layers: usize,
-    pub object_decoder_layers: usize,
+    /// Width of the object embedding the posterior logits are read from.
+    pub object_embed: usize,
     pub visual_categoricals: usize,
     pub visual_classes: usize,
     /// Channels of the first conv; doubled at each of the stride-2 stages.
@@ -208,8 +209,7 @@ impl Default for WorldModelSection {
             object_categoricals: 16,
             object_classes: 16,
             object_hidden: 1024,
-            object_encoder_layers: 2,
-            object_decoder_layers: 3,
+            object_embed: 256,
             visual_categoricals: 32,
             visual_classes: 32,
             visual_channels: 32,

@@ -172,14 +172,7 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
         ("world_model.object_categoricals", wm.object_categoricals),
         ("world_model.object_classes", wm.object_classes),
         ("world_model.object_hidden", wm.object_hidden),
-        (
-            "world_model.object_encoder_layers",
-            wm.object_encoder_layers,
-        ),
-        (
-            "world_model.object_decoder_layers",
-            wm.object_decoder_layers,
-        ),
+        ("world_model.object_embed", wm.object_embed),
         ("world_model.visual_categoricals", wm.visual_categoricals),
         ("world_model.visual_classes", wm.visual_classes),
         ("world_model.visual_channels", wm.visual_channels),

@@ -100,31 +100,37 @@ impl WorldModelStats {
 /// Adam (lr, betas and epsilon from the config) with global-norm clipping.
 #[derive(Clone)]
 pub struct WorldModelOptimizer {
-    optim: ModuleOptimizer,
-    lr: f64,
-    max_grad_norm: f32,
+    inner: ClippedAdam,
 }
 
 impl WorldModelOptimizer {
     /// The paper's optimiser for the given config (Adam lr 1e-4, clip 1000 by default).
     pub fn new(cfg: &WorldModelConfig) -> Self {
         Self {
-            optim: AdamConfig::new()
-                .with_beta_1(cfg.adam_beta1)
-                .with_beta_2(cfg.adam_beta2)
-                .with_epsilon(cfg.adam_eps)
-                .init(),
-            lr: cfg.lr,
-            max_grad_norm: cfg.grad_clip,
+            inner: ClippedAdam::new(
+                cfg.lr,
+                cfg.adam_eps,
+                cfg.adam_beta1,
+                cfg.adam_beta2,
+                cfg.grad_clip,
+            ),
         }
     }
 
     /// Backpropagates `loss`, clips the gradients of `module` by global norm and applies Adam.
     /// Returns the updated module and the norm before clipping.
     pub fn apply<M: Module>(&mut self, module: M, loss: Tensor<1>) -> (M, f32) {
-        let grads = GradientsParams::from_grads(loss.backward(), &module);
-        let (grads, norm) = clip_grad_norm(&module, grads, self.max_grad_norm);
-        (self.optim.step(self.lr, module, grads), norm)
+        self.inner.apply(module, loss)
+    }
+
+    /// The optimiser's state, for checkpoints.
+    pub fn optimizer(&self) -> &ModuleOptimizer {
+        self.inner.optimizer()
+    }
+
+    /// Replaces the optimiser's state (from a checkpoint).
+    pub fn set_optimizer(&mut self, optim: ModuleOptimizer) {
+        self.inner.set_optimizer(optim);
     }
 
     /// One world-model gradient step on `batch`. The model must live on an autodiff device.

@@ -1,0 +1,161 @@
+//! `octorm eval`: play full episodes with a trained agent and report its score.
+
+use crate::agent::Agent;
+use crate::cli::EvalArgs;
+use crate::config::{self, EnvKind};
+use crate::env::{self, Action};
+use crate::model::{Latents, WorldModel};
+use crate::objects::draw;
+use crate::train::{Perception, checkpoint, single_observation};
+use crate::video::GifWriter;
+use anyhow::Context;
+use burn::tensor::{Int, Tensor, TensorData};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
+use std::process::ExitCode;
+
+static SCORES: &str = include_str!("../../data/atari100k_scores.csv");
+
+/// `(random, human)` scores of an Atari 100k game.
+pub fn reference_scores(rom: &str) -> Option<(f64, f64)> {
+    SCORES
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .skip(1)
+        .find_map(|l| {
+            let mut f = l.split(',');
+            (f.next()? == rom).then(|| Some((f.next()?.parse().ok()?, f.next()?.parse().ok()?)))?
+        })
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
+    let ckpt = checkpoint::resolve(&args.checkpoint)?;
+    let meta = checkpoint::load_meta(&ckpt)?;
+    let cfg = config::parse(&ckpt.join("meta.json").display().to_string(), &meta.config, &[])?;
+    let device = args
+        .device
+        .open()
+        .with_context(|| format!("cannot open device `{}`", args.device))?;
+    let mut wm: WorldModel = meta.world_model.init(&device);
+    checkpoint::load_weights(&mut wm, &ckpt.join("world_model.safetensors"))?;
+    let wm = {
+        use burn::module::Module;
+        wm.valid()
+    };
+    let mut agent = Agent::new(meta.agent.clone(), &device);
+    checkpoint::load_weights(&mut agent.nets, &ckpt.join("agent.safetensors"))?;
+
+    let mut env = env::make(&cfg.env).context("cannot build the environment")?;
+    let mut perception = Perception::new(&cfg, env.as_ref())?;
+    let episodes = args.episodes.unwrap_or(cfg.eval.episodes).max(1);
+    let seed = args.seed.unwrap_or(cfg.eval.seed);
+    let greedy = args.greedy || cfg.eval.greedy;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut gif = args
+        .video
+        .as_deref()
+        .map(|p| GifWriter::create(p, 67).with_context(|| format!("cannot create {}", p.display())))
+        .transpose()?;
+    let names = cfg.objects.names.clone();
+    let wcfg = wm.config().clone();
+
+    println!(
+        "evaluating {} over {episodes} episodes ({})",
+        ckpt.display(),
+        if greedy { "greedy" } else { "sampled actions" }
+    );
+    let mut returns = Vec::new();
+    for ep in 0..episodes {
+        let mut frame = env.reset(Some(seed.wrapping_add(u64::from(ep))))?.frame;
+        perception.reset();
+        let mut history: VecDeque<(Latents, i64)> = VecDeque::new();
+        let (mut ret, mut len) = (0f64, 0u64);
+        loop {
+            let p = perception.perceive(&frame)?;
+            if ep == 0
+                && let Some(g) = gif.as_mut()
+            {
+                let shown = match perception.last_objects() {
+                    Some(o) => draw::tracking_overlay(&frame, o, &names),
+                    None => frame.clone(),
+                };
+                g.push(&shown).context("cannot write the video")?;
+            }
+            let post = wm.encode(&single_observation(&p, &wcfg, &device)).samples;
+            let action = if history.is_empty() {
+                0
+            } else {
+                let hist: Vec<Latents> = history.iter().map(|(l, _)| l.clone()).collect();
+                let acts: Vec<i64> = history.iter().map(|(_, a)| *a).collect();
+                let n = acts.len();
+                let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
+                let hidden = wm.observe(&Latents::cat_time(hist), actions, &mut wm.empty_cache());
+                let [_, t, s, d] = hidden.dims();
+                let last = hidden.slice([0..1, t - 1..t, 0..s, 0..d]);
+                let f = wm.features(&post, last).reshape([1, wcfg.feature_dim()]);
+                let logits = agent
+                    .policy_logits(f)
+                    .into_data()
+                    .convert::<f32>()
+                    .to_vec::<f32>()
+                    .expect("f32 logits");
+                agent.config.policy.sample_host(&logits, greedy, &mut rng) as i64
+            };
+            history.push_back((post, action));
+            while history.len() > cfg.train.env_context {
+                history.pop_front();
+            }
+            let step = env.step(&Action::Discrete(action as usize))?;
+            ret += f64::from(step.reward);
+            len += 1;
+            frame = step.observation.frame;
+            // Full episodes: a life loss goes on; only game over or the time limit ends one.
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        println!("episode {}: return {ret} ({len} steps)", ep + 1);
+        returns.push(ret);
+    }
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    println!("mean return {mean:.2} ± {std:.2} over {} episodes", returns.len());
+    let hns = (cfg.env.kind == EnvKind::Atari)
+        .then(|| reference_scores(&cfg.env.game))
+        .flatten()
+        .map(|(random, human)| (mean - random) / (human - random));
+    if let Some(h) = hns {
+        println!("human-normalised score {h:.3}");
+    }
+    let report = serde_json::json!({
+        "checkpoint": ckpt.display().to_string(),
+        "env_steps": meta.env_steps,
+        "episodes": returns.len(),
+        "seed": seed,
+        "greedy": greedy,
+        "returns": returns,
+        "mean_return": mean,
+        "std_return": std,
+        "human_normalised_score": hns,
+    });
+    let out = ckpt.join("eval.json");
+    std::fs::write(&out, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("cannot write {}", out.display()))?;
+    println!("wrote {}", out.display());
+    if let Some(p) = &args.video {
+        println!("wrote {}", p.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn reference_scores_are_read() {
+        assert_eq!(super::reference_scores("pong"), Some((-21.0, 15.0)));
+        assert_eq!(super::reference_scores("ms_pacman"), Some((307.0, 6952.0)));
+        assert_eq!(super::reference_scores("nope"), None);
+    }
+}

@@ -1,0 +1,98 @@
+//! `octorm train`: train an agent as a config says, or continue a run with `--resume`.
+
+use crate::cli::TrainArgs;
+use crate::config::{self, Config, Progress};
+use crate::train::{self, TrainOptions, checkpoint};
+use anyhow::Context;
+use std::io::IsTerminal;
+use std::path::Path;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
+    let (config, name) = match (&args.resume, &args.config) {
+        (Some(resume), _) => {
+            // The run's own resolved config: a resumed run must train exactly as it started.
+            let ckpt = checkpoint::resolve(resume)?;
+            let meta = checkpoint::load_meta(&ckpt)?;
+            let source = ckpt.join("meta.json").display().to_string();
+            let config = config::parse(&source, &meta.config, &[])?;
+            let name = resume
+                .file_name()
+                .map_or("run".into(), |n| n.to_string_lossy().into_owned());
+            (config, name)
+        }
+        (None, Some(path)) => {
+            let loaded = config::load(path, &args.overrides)?;
+            let name = Path::new(path)
+                .file_stem()
+                .map_or("run".into(), |s| s.to_string_lossy().into_owned());
+            (loaded.config, name)
+        }
+        (None, None) => unreachable!("clap requires --config without --resume"),
+    };
+    let resolved = resolved_toml(&config);
+    let device = args
+        .device
+        .open()
+        .with_context(|| format!("cannot open device `{}`", args.device))?;
+    let interrupted = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        // A second Ctrl-C while the checkpoint is written is left to the default handler's
+        // successor: the flag is already set, so the loop stops at its next step regardless.
+        let _ = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst));
+    }
+    let progress_bar = match config.logging.progress {
+        Progress::Bar => true,
+        Progress::Plain => false,
+        Progress::Auto => std::io::stdout().is_terminal(),
+    };
+    let opts = TrainOptions {
+        device,
+        run_dir: args.run_dir.clone(),
+        resume: args.resume.clone(),
+        name,
+        progress_bar,
+        inject_nan_at: args.inject_nan_at,
+        interrupted,
+    };
+    println!(
+        "training on {} for {} env steps (train ratio {}, {} world model)",
+        args.device.concrete(),
+        config.train.total_steps,
+        config.train.train_ratio,
+        match config.world_model.modules {
+            config::Modules::Both => "objects + visual",
+            config::Modules::Objects => "objects-only",
+            config::Modules::Visual => "visual-only",
+        }
+    );
+    let summary = train::train(&config, &resolved, &opts)?;
+    println!(
+        "{} after {} env steps, {} train steps, {} episodes",
+        if summary.interrupted {
+            "interrupted"
+        } else {
+            "finished"
+        },
+        summary.env_steps,
+        summary.train_steps,
+        summary.episodes
+    );
+    println!("run directory: {}", summary.run_dir.display());
+    if let Some(c) = &summary.last_checkpoint {
+        println!("checkpoint: {}", c.display());
+    }
+    Ok(if summary.interrupted {
+        ExitCode::from(130)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+/// The config as the run records it: every field, defaults included.
+pub fn resolved_toml(config: &Config) -> String {
+    toml::to_string_pretty(config).expect("a config serialises to TOML")
+}

@@ -1,0 +1,634 @@
+//! The training loop (SPEC.md section 5), in the order it runs: act in the environment and
+//! store the step; every `1 / train_ratio` steps update the world model on replayed sequences,
+//! imagine trajectories from replayed context, update the actor-critic on them; checkpoint.
+
+pub mod checkpoint;
+pub mod run_dir;
+pub mod settings;
+
+use crate::agent::policy::PolicyKind;
+use crate::agent::{Agent, AgentConfig, Trajectories};
+use crate::config::{Config, EnvKind};
+use crate::env::{self, Action, ActionSpace, AreaResize, Env, Frame};
+use crate::model::{Latents, Observation, WorldModel, WorldModelBatch, WorldModelConfig, WorldModelOptimizer};
+use crate::objects::{self, ObjectExtractor};
+use crate::replay::{Batch, ReplayBuffer, Transition};
+use anyhow::{Context, bail};
+use burn::module::Module;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use checkpoint::{Meta, Saving};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use run_dir::RunDir;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Turns environment frames into what the replay buffer and the models take: the resized
+/// visual input and, with the object module on, the extractor's features.
+pub struct Perception {
+    resize: AreaResize,
+    small: Frame,
+    extractor: Option<Box<dyn ObjectExtractor>>,
+    last: Option<objects::ObjectFrame>,
+    pub num_objects: usize,
+    pub obj_dim: usize,
+}
+
+/// One perceived step, host-side.
+pub struct Perceived {
+    /// `S * S * 3` RGB bytes, HWC.
+    pub frame: Vec<u8>,
+    /// `K * obj_dim` features (zeros for absent objects).
+    pub objects: Vec<f32>,
+    pub presence: Vec<bool>,
+}
+
+impl Perception {
+    pub fn new(cfg: &Config, env: &dyn Env) -> anyhow::Result<Self> {
+        let side = cfg.env.image_size as usize;
+        let extractor = if cfg.world_model.modules.uses_objects() {
+            Some(
+                objects::build(&cfg.objects)
+                    .context("cannot build the object extractor")?
+                    .context("the object module is on but objects.extractor is \"none\"")?,
+            )
+        } else {
+            None
+        };
+        let (num_objects, obj_dim) = extractor
+            .as_ref()
+            .map_or((0, 0), |e| (e.names().len(), e.feature_dim()));
+        Ok(Self {
+            resize: AreaResize::new(env.frame_size(), (side, side)),
+            small: Frame::new(side, side),
+            extractor,
+            last: None,
+            num_objects,
+            obj_dim,
+        })
+    }
+
+    /// What the extractor saw in the last perceived frame (for overlays).
+    pub fn last_objects(&self) -> Option<&objects::ObjectFrame> {
+        self.last.as_ref()
+    }
+
+    /// Call at every episode start.
+    pub fn reset(&mut self) {
+        if let Some(e) = self.extractor.as_mut() {
+            e.reset();
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        self.extractor
+            .as_ref()
+            .map_or_else(|| "no object extractor".into(), |e| e.describe())
+    }
+
+    pub fn perceive(&mut self, frame: &Frame) -> anyhow::Result<Perceived> {
+        self.resize.apply_into(frame, &mut self.small);
+        let (objects, presence) = match self.extractor.as_mut() {
+            Some(e) => {
+                let o = e.extract(frame).context("object extraction failed")?;
+                let out = (o.features.clone(), o.present.clone());
+                self.last = Some(o);
+                out
+            }
+            None => (Vec::new(), Vec::new()),
+        };
+        Ok(Perceived {
+            frame: self.small.data.clone(),
+            objects,
+            presence,
+        })
+    }
+}
+
+/// Host batch → model tensors on `device`.
+pub fn to_model_batch(b: &Batch, cfg: &WorldModelConfig, device: &Device) -> WorldModelBatch {
+    let (n, t) = (b.batch, b.len);
+    WorldModelBatch {
+        observation: to_observation(b, cfg, device),
+        actions: Tensor::from_data(TensorData::new(b.actions.clone(), [n, t]), device),
+        rewards: Tensor::from_data(TensorData::new(b.rewards.clone(), [n, t]), device),
+        terminations: Tensor::from_data(TensorData::new(b.terminations.clone(), [n, t]), device),
+    }
+}
+
+fn to_observation(b: &Batch, cfg: &WorldModelConfig, device: &Device) -> Observation {
+    let (n, t, s) = (b.batch, b.len, cfg.image_size);
+    Observation {
+        objects: cfg.modules.has_objects().then(|| {
+            Tensor::from_data(
+                TensorData::new(b.objects.clone(), [n, t, cfg.num_objects, cfg.obj_dim]),
+                device,
+            )
+        }),
+        frames: cfg.modules.has_visual().then(|| {
+            Tensor::from_data(TensorData::new(b.frames.clone(), [n, t, 3, s, s]), device)
+        }),
+    }
+}
+
+/// Options of a training run beyond the config.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub device: Device,
+    /// Where the run goes; a new `<run_root>/<name>-<timestamp>/` when `None`.
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in this directory.
+    pub resume: Option<PathBuf>,
+    pub name: String,
+    /// Show an indicatif bar (a terminal) or print plain lines.
+    pub progress_bar: bool,
+    /// Test hook: poison the reward of the world-model batch at this train step, so the NaN
+    /// guard is exercised through the real loss.
+    pub inject_nan_at: Option<u64>,
+    /// Set from a Ctrl-C handler: checkpoint and stop.
+    pub interrupted: Arc<AtomicBool>,
+}
+
+/// How a run ended.
+#[derive(Debug)]
+pub struct TrainSummary {
+    pub run_dir: PathBuf,
+    pub env_steps: u64,
+    pub train_steps: u64,
+    pub episodes: u64,
+    pub last_checkpoint: Option<PathBuf>,
+    pub interrupted: bool,
+}
+
+/// The actor acting in the real environment: a short history of posterior latents and actions
+/// gives the hidden state, the current observation's posterior the latent (the same feature
+/// layout imagination uses).
+struct Actor {
+    history: VecDeque<(Latents, i64)>,
+    context: usize,
+}
+
+impl Actor {
+    fn act(
+        &mut self,
+        wm: &WorldModel,
+        agent: &Agent,
+        obs: Observation,
+        rng: &mut ChaCha8Rng,
+        greedy: bool,
+    ) -> (u64, Latents) {
+        let post = wm.encode(&obs);
+        let latents = post.samples;
+        let device = obs
+            .frames
+            .as_ref()
+            .map(|f| f.device())
+            .or_else(|| obs.objects.as_ref().map(|o| o.device()))
+            .expect("an observation part");
+        let hist: Vec<Latents> = self.history.iter().map(|(l, _)| l.clone()).collect();
+        let acts: Vec<i64> = self.history.iter().map(|(_, a)| *a).collect();
+        let n = acts.len();
+        let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
+        let mut cache = wm.empty_cache();
+        let hidden = wm.observe(&Latents::cat_time(hist), actions, &mut cache);
+        let [_, t, slots, d] = hidden.dims();
+        let last = hidden.slice([0..1, t - 1..t, 0..slots, 0..d]);
+        let features = wm.features(&latents, last).reshape([1, wm.config().feature_dim()]);
+        let logits = agent
+            .nets
+            .actor
+            .valid()
+            .forward(features)
+            .into_data()
+            .convert::<f32>()
+            .to_vec::<f32>()
+            .expect("f32 logits");
+        let action = agent.config.policy.sample_host(&logits, greedy, rng);
+        (action, latents)
+    }
+
+    fn record(&mut self, latents: Latents, action: i64) {
+        self.history.push_back((latents, action));
+        while self.history.len() > self.context {
+            self.history.pop_front();
+        }
+    }
+}
+
+/// One observation as a `[1, 1, ...]` model input.
+pub fn single_observation(p: &Perceived, cfg: &WorldModelConfig, device: &Device) -> Observation {
+    let s = cfg.image_size;
+    let mut chw = Vec::with_capacity(3 * s * s);
+    for ch in 0..3 {
+        chw.extend(p.frame[ch..].iter().step_by(3).map(|&v| f32::from(v) / 255.0));
+    }
+    Observation {
+        objects: cfg.modules.has_objects().then(|| {
+            Tensor::from_data(
+                TensorData::new(p.objects.clone(), [1, 1, cfg.num_objects, cfg.obj_dim]),
+                device,
+            )
+        }),
+        frames: cfg
+            .modules
+            .has_visual()
+            .then(|| Tensor::from_data(TensorData::new(chw, [1, 1, 3, s, s]), device)),
+    }
+}
+
+/// Imagines `horizon` steps from replayed context and returns the trajectories for the
+/// actor-critic (world model and actor in inference mode: no graph, no dropout).
+pub fn imagine(
+    wm: &WorldModel,
+    actor: &crate::agent::Head,
+    policy: PolicyKind,
+    context: &Batch,
+    horizon: usize,
+    device: &Device,
+) -> Trajectories {
+    let cfg = wm.config();
+    let (n, c) = (context.batch, context.len);
+    let obs = to_observation(context, cfg, device);
+    let actions = Tensor::<2, Int>::from_data(TensorData::new(context.actions.clone(), [n, c]), device);
+    let mut state = wm.start_imagination(&obs, actions);
+    let mut features = vec![wm.state_features(&state)];
+    let (mut acts, mut rewards, mut conts) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..horizon {
+        let logits = actor.forward(features.last().expect("one state").clone());
+        let a = policy.sample(logits).reshape([n]);
+        let step = wm.imagine_step(&mut state, a.clone());
+        acts.push(a.reshape([n, 1]));
+        rewards.push(step.reward.reshape([n, 1]));
+        // Binary continuation, as the reference: the step terminates where p > 0.5.
+        conts.push(step.termination_prob.lower_elem(0.5).float().reshape([n, 1]));
+        features.push(wm.state_features(&state));
+    }
+    let features: Vec<Tensor<3>> = features.into_iter().map(|f| f.unsqueeze_dim(1)).collect();
+    Trajectories {
+        features: Tensor::cat(features, 1),
+        actions: Tensor::cat(acts, 1),
+        rewards: Tensor::cat(rewards, 1),
+        continues: Tensor::cat(conts, 1),
+    }
+}
+
+fn finite(stats: &[(&'static str, f32)]) -> Option<&'static str> {
+    stats.iter().find(|(_, v)| !v.is_finite()).map(|(n, _)| *n)
+}
+
+/// Trains as the config says. Returns how the run ended; an error for a non-finite loss (with
+/// the last good checkpoint named) or any failure on the way.
+pub fn train(
+    config: &Config,
+    resolved_toml: &str,
+    opts: &TrainOptions,
+) -> anyhow::Result<TrainSummary> {
+    let mut env = env::make(&config.env).context("cannot build the environment")?;
+    let space = env.action_space();
+    let num_actions = match space {
+        ActionSpace::Discrete(n) => n,
+        ActionSpace::MultiBinary(_) => {
+            bail!("training with multi-binary action spaces needs a world model over key states, which octorm does not have yet")
+        }
+    };
+    let mut perception = Perception::new(config, env.as_ref())?;
+    let device = opts.device.clone().autodiff();
+
+    let wm_cfg = settings::world_model_config(config, num_actions, perception.obj_dim);
+    wm_cfg.validate().context("invalid world-model settings")?;
+    let agent_cfg: AgentConfig = settings::agent_config(config, wm_cfg.feature_dim(), space);
+    let replay_cfg = settings::replay_config(config, perception.obj_dim);
+    let t = &config.train;
+
+    // Fresh or resumed state.
+    let (run_path, mut wm, mut wm_optim, mut agent, mut replay, mut meta);
+    if let Some(resume) = &opts.resume {
+        let ckpt = checkpoint::resolve(resume)?;
+        let m = checkpoint::load_meta(&ckpt)?;
+        if m.config != resolved_toml {
+            bail!(
+                "{} was trained with a different config; resume uses the run's own config.toml (differences are not applied)",
+                ckpt.display()
+            );
+        }
+        let mut w = m.world_model.init(&device);
+        checkpoint::load_weights(&mut w, &ckpt.join("world_model.safetensors"))?;
+        let mut o = WorldModelOptimizer::new(&m.world_model);
+        o.set_optimizer(checkpoint::load_optimizer(
+            o.optimizer().clone(),
+            &ckpt.join("world_model_optim.bpk"),
+        )?);
+        let mut a = Agent::new(m.agent.clone(), &device);
+        checkpoint::load_weights(&mut a.nets, &ckpt.join("agent.safetensors"))?;
+        a.optim.set_optimizer(checkpoint::load_optimizer(
+            a.optim.optimizer().clone(),
+            &ckpt.join("agent_optim.bpk"),
+        )?);
+        a.normalizer = m.normalizer.clone();
+        let r = ReplayBuffer::load(&ckpt.join("replay.bin"), replay_cfg.clone())
+            .with_context(|| format!("cannot load {}", ckpt.join("replay.bin").display()))?;
+        run_path = resume_run_dir(resume, &ckpt);
+        (wm, wm_optim, agent, replay, meta) = (w, o, a, r, m);
+    } else {
+        run_path = opts.run_dir.clone().unwrap_or_else(|| {
+            config
+                .logging
+                .run_root
+                .join(format!("{}-{}", opts.name, run_dir::timestamp()))
+        });
+        wm = wm_cfg.init(&device);
+        wm_optim = WorldModelOptimizer::new(&wm_cfg);
+        agent = Agent::new(agent_cfg.clone(), &device);
+        replay = ReplayBuffer::new(replay_cfg.clone());
+        meta = Meta {
+            format: checkpoint::FORMAT.into(),
+            version: checkpoint::VERSION,
+            env_steps: 0,
+            train_steps: 0,
+            episodes: 0,
+            config: resolved_toml.to_string(),
+            world_model: wm_cfg.clone(),
+            agent: agent_cfg.clone(),
+            normalizer: agent.normalizer.clone(),
+            rng: ChaCha8Rng::seed_from_u64(t.seed),
+            train_debt: 0.0,
+        };
+    }
+    let mut rd = if opts.resume.is_some() {
+        RunDir::open(&run_path)?
+    } else {
+        RunDir::create(&run_path, resolved_toml)?
+    };
+    rd.log(&format!(
+        "{} {}: env {}; objects: {}; world model {:?} (feature dim {}); device {:?}",
+        if opts.resume.is_some() { "resume" } else { "start" },
+        run_path.display(),
+        env.describe(),
+        perception.describe(),
+        wm_cfg.modules,
+        wm_cfg.feature_dim(),
+        opts.device
+    ));
+
+    let mut rng = meta.rng.clone();
+    let mut last_ckpt: Option<PathBuf> = None;
+    // Seed the episode by the step count so a resumed run does not replay its first episode.
+    let mut frame = env.reset(Some(t.seed.wrapping_add(meta.env_steps)))?.frame;
+    perception.reset();
+    let mut actor = Actor {
+        history: VecDeque::new(),
+        context: t.env_context,
+    };
+    let (mut ep_return, mut ep_len, mut first) = (0f64, 0u64, true);
+    let mut recent: VecDeque<f64> = VecDeque::new();
+    let bar = opts.progress_bar.then(|| {
+        let b = indicatif::ProgressBar::new(t.total_steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} env steps  {per_sec}  eta {eta}  {msg}",
+            )
+            .expect("valid template"),
+        );
+        b.set_position(meta.env_steps);
+        b
+    });
+    let started = Instant::now();
+    let start_steps = meta.env_steps;
+    let (mut act_time, mut train_time) = (0f64, 0f64);
+    let mut interrupted = false;
+
+    while meta.env_steps < t.total_steps {
+        if opts.interrupted.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+        // Act.
+        let t0 = Instant::now();
+        let perceived = perception.perceive(&frame)?;
+        let warm = replay.len() as u64 >= t.warmup_steps.max(t.batch_length as u64);
+        let (action, latents) = if first {
+            // Every episode starts with NOOP (action 0 of the minimal set).
+            (0, None)
+        } else if !warm || rng.random::<f64>() < t.epsilon {
+            (rng.random_range(0..num_actions) as u64, None)
+        } else {
+            let wm_v = wm.valid();
+            let obs = single_observation(&perceived, &wm_cfg, &opts.device);
+            let (a, l) = actor.act(&wm_v, &agent, obs, &mut rng, false);
+            (a, Some(l))
+        };
+        let latents = match latents {
+            Some(l) => l,
+            None => {
+                let wm_v = wm.valid();
+                wm_v.encode(&single_observation(&perceived, &wm_cfg, &opts.device))
+                    .samples
+            }
+        };
+        actor.record(latents, action as i64);
+        let step = env.step(&Action::Discrete(action as usize))?;
+        replay.push(Transition {
+            frame: &perceived.frame,
+            objects: &perceived.objects,
+            presence: &perceived.presence,
+            action: action as u32,
+            reward: step.reward,
+            terminated: step.terminated,
+            life_lost: step.life_lost,
+            first,
+        })?;
+        act_time += t0.elapsed().as_secs_f64();
+        meta.env_steps += 1;
+        ep_return += f64::from(step.reward);
+        ep_len += 1;
+        first = false;
+        frame = step.observation.frame;
+        let capped = ep_len >= t.max_episode_steps;
+        if step.terminated || step.truncated || capped {
+            meta.episodes += 1;
+            rd.metrics(
+                meta.env_steps,
+                "episode",
+                &[
+                    ("episode/return", ep_return),
+                    ("episode/length", ep_len as f64),
+                    ("episode/index", meta.episodes as f64),
+                ],
+            );
+            recent.push_back(ep_return);
+            if recent.len() > 10 {
+                recent.pop_front();
+            }
+            rd.log(&format!(
+                "step {}: episode {} return {ep_return} length {ep_len}",
+                meta.env_steps, meta.episodes
+            ));
+            frame = env.reset(None)?.frame;
+            perception.reset();
+            actor.history.clear();
+            (ep_return, ep_len, first) = (0.0, 0, true);
+        }
+
+        // Train, honouring the train ratio over the run.
+        if warm {
+            meta.train_debt += t.train_ratio;
+        }
+        while meta.train_debt >= 1.0 {
+            meta.train_debt -= 1.0;
+            let t1 = Instant::now();
+            let batch = replay.sample(t.batch_size, t.batch_length, &mut rng)?;
+            let mut model_batch = to_model_batch(&batch, &wm_cfg, &device);
+            if opts.inject_nan_at == Some(meta.train_steps) {
+                model_batch.rewards = model_batch.rewards.mul_scalar(f32::NAN);
+            }
+            let (w, stats) = wm_optim.step(wm, &model_batch);
+            wm = w;
+            if let Some(name) = finite(&stats.losses) {
+                bail!(non_finite(name, meta.env_steps, &last_ckpt));
+            }
+            let context = replay.sample(t.imagine_batch_size, t.imagine_context, &mut rng)?;
+            let traj = imagine(
+                &wm.valid(),
+                &agent.nets.actor.valid(),
+                agent.config.policy,
+                &context,
+                t.imagine_horizon,
+                &opts.device,
+            );
+            let traj = Trajectories {
+                features: traj.features.autodiff(),
+                actions: traj.actions.autodiff(),
+                rewards: traj.rewards.autodiff(),
+                continues: traj.continues.autodiff(),
+            };
+            let ac = agent.update(&traj);
+            if let Some(name) = finite(&ac.values) {
+                bail!(non_finite(name, meta.env_steps, &last_ckpt));
+            }
+            meta.train_steps += 1;
+            train_time += t1.elapsed().as_secs_f64();
+            if meta.train_steps % config.logging.log_every.max(1) == 0 || meta.train_steps == 1 {
+                let mut values: Vec<(&str, f64)> = stats
+                    .losses
+                    .iter()
+                    .map(|(n, v)| (*n, f64::from(*v)))
+                    .collect();
+                values.push(("world_model/grad_norm", f64::from(stats.grad_norm)));
+                values.extend(ac.values.iter().map(|(n, v)| (*n, f64::from(*v))));
+                let elapsed = started.elapsed().as_secs_f64().max(1e-9);
+                values.push((
+                    "env/steps_per_second",
+                    (meta.env_steps - start_steps) as f64 / elapsed,
+                ));
+                values.push(("train/steps_per_second", meta.train_steps as f64 / elapsed));
+                values.push(("train/seconds_per_train_step", train_time / meta.train_steps as f64));
+                values.push((
+                    "env/seconds_per_env_step",
+                    act_time / (meta.env_steps - start_steps).max(1) as f64,
+                ));
+                rd.metrics(meta.env_steps, "train", &values);
+            }
+        }
+
+        if meta.env_steps % t.checkpoint_every == 0 {
+            meta.rng = rng.clone();
+            meta.normalizer = agent.normalizer.clone();
+            last_ckpt = Some(save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay)?);
+        }
+        if meta.env_steps % config.logging.log_every.max(1) == 0 || bar.is_some() {
+            let mean = if recent.is_empty() {
+                f64::NAN
+            } else {
+                recent.iter().sum::<f64>() / recent.len() as f64
+            };
+            let msg = format!(
+                "episodes {}  mean return (last {}) {mean:.2}  train steps {}",
+                meta.episodes,
+                recent.len(),
+                meta.train_steps
+            );
+            match &bar {
+                Some(b) => {
+                    b.set_position(meta.env_steps);
+                    b.set_message(msg);
+                }
+                None => {
+                    let sps = (meta.env_steps - start_steps) as f64
+                        / started.elapsed().as_secs_f64().max(1e-9);
+                    println!("step {}/{} ({sps:.1} steps/s)  {msg}", meta.env_steps, t.total_steps);
+                }
+            }
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    meta.rng = rng.clone();
+    meta.normalizer = agent.normalizer.clone();
+    let final_ckpt = save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay)?;
+    rd.log(&format!(
+        "{} at step {}; checkpoint {}",
+        if interrupted { "interrupted" } else { "finished" },
+        meta.env_steps,
+        final_ckpt.display()
+    ));
+    Ok(TrainSummary {
+        run_dir: run_path,
+        env_steps: meta.env_steps,
+        train_steps: meta.train_steps,
+        episodes: meta.episodes,
+        last_checkpoint: Some(final_ckpt),
+        interrupted,
+    })
+}
+
+fn non_finite(name: &str, step: u64, last: &Option<PathBuf>) -> String {
+    format!(
+        "training stopped at env step {step}: `{name}` is not finite (NaN or inf); {}",
+        match last {
+            Some(p) => format!("the last good checkpoint is {}", p.display()),
+            None => "no checkpoint was written before it".into(),
+        }
+    )
+}
+
+fn save_checkpoint(
+    rd: &RunDir,
+    meta: &Meta,
+    wm: &WorldModel,
+    wm_optim: &WorldModelOptimizer,
+    agent: &Agent,
+    replay: &ReplayBuffer,
+) -> anyhow::Result<PathBuf> {
+    Ok(checkpoint::save(
+        &rd.checkpoints(),
+        &Saving {
+            meta,
+            world_model: wm,
+            agent: &agent.nets,
+            world_model_optim: wm_optim.optimizer(),
+            agent_optim: agent.optim.optimizer(),
+            replay: Some(replay),
+        },
+        2,
+    )?)
+}
+
+/// The run directory of a checkpoint given to `--resume`.
+fn resume_run_dir(given: &Path, ckpt: &Path) -> PathBuf {
+    if given.join("config.toml").is_file() {
+        return given.to_path_buf();
+    }
+    // .../run/checkpoints/step-N
+    ckpt.parent()
+        .and_then(Path::parent)
+        .map_or_else(|| given.to_path_buf(), Path::to_path_buf)
+}
+
+/// Whether the environment kind reports Atari scores (for the human-normalised score).
+pub fn is_atari(c: &Config) -> bool {
+    c.env.kind == EnvKind::Atari
+}

@@ -1,0 +1,137 @@
+//! A run's directory: the resolved config, `metrics.jsonl`, a human-readable `train.log` and
+//! `checkpoints/`.
+
+use serde_json::{Map, Value};
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// An open run directory.
+pub struct RunDir {
+    pub path: PathBuf,
+    metrics: BufWriter<File>,
+    log: BufWriter<File>,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("run directory {path}: {what}")]
+pub struct RunDirError {
+    pub path: PathBuf,
+    pub what: String,
+    #[source]
+    pub source: Option<std::io::Error>,
+}
+
+fn io_err(path: &Path, what: &str) -> impl FnOnce(std::io::Error) -> RunDirError {
+    let path = path.to_path_buf();
+    let what = what.to_string();
+    move |source| RunDirError {
+        path,
+        what,
+        source: Some(source),
+    }
+}
+
+/// `YYYYmmdd-HHMMSS` in UTC, for run names.
+pub fn timestamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+impl RunDir {
+    /// Creates a new run directory (failing if it already holds a run) and writes the resolved
+    /// config into it.
+    pub fn create(path: &Path, resolved_config: &str) -> Result<Self, RunDirError> {
+        if path.join("config.toml").exists() {
+            return Err(RunDirError {
+                path: path.to_path_buf(),
+                what: "already holds a run; use --resume to continue it, or another --run-dir"
+                    .into(),
+                source: None,
+            });
+        }
+        std::fs::create_dir_all(path.join("checkpoints")).map_err(io_err(path, "cannot create"))?;
+        std::fs::write(path.join("config.toml"), resolved_config)
+            .map_err(io_err(path, "cannot write config.toml"))?;
+        Self::open(path)
+    }
+
+    /// Opens an existing run directory to append to it (resume).
+    pub fn open(path: &Path) -> Result<Self, RunDirError> {
+        let append = |name: &str| {
+            OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path.join(name))
+                .map(BufWriter::new)
+                .map_err(io_err(path, &format!("cannot open {name}")))
+        };
+        Ok(Self {
+            path: path.to_path_buf(),
+            metrics: append("metrics.jsonl")?,
+            log: append("train.log")?,
+        })
+    }
+
+    pub fn checkpoints(&self) -> PathBuf {
+        self.path.join("checkpoints")
+    }
+
+    /// Appends one JSON line `{"step": .., "kind": .., <values>}` to metrics.jsonl.
+    pub fn metrics(&mut self, step: u64, kind: &str, values: &[(&str, f64)]) {
+        let mut m = Map::new();
+        m.insert("step".into(), Value::from(step));
+        m.insert("kind".into(), Value::from(kind));
+        for (k, v) in values {
+            // JSON has no NaN: a non-finite value is written as null.
+            let v = serde_json::Number::from_f64(*v).map_or(Value::Null, Value::Number);
+            m.insert((*k).to_string(), v);
+        }
+        let _ = writeln!(self.metrics, "{}", Value::Object(m));
+        let _ = self.metrics.flush();
+    }
+
+    /// Appends a line to train.log.
+    pub fn log(&mut self, line: &str) {
+        let _ = writeln!(self.log, "{line}");
+        let _ = self.log.flush();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_are_json_lines_and_refuses_to_overwrite() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        let mut rd = RunDir::create(&run, "x = 1").unwrap();
+        rd.metrics(3, "episode", &[("return", 2.5), ("bad", f64::NAN)]);
+        let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        let v: Value = serde_json::from_str(text.trim()).unwrap();
+        assert_eq!(v["step"], 3);
+        assert_eq!(v["return"], 2.5);
+        assert!(v["bad"].is_null());
+        assert!(RunDir::create(&run, "x = 1").is_err());
+        assert_eq!(timestamp().len(), 15);
+    }
+}

@@ -1,0 +1,103 @@
+//! From the user's TOML sections to the model, agent and replay configs.
+
+use crate::agent::AgentConfig;
+use crate::agent::policy::PolicyKind;
+use crate::config::{Config, Modules};
+use crate::env::ActionSpace;
+use crate::model::{LossWeights, ModuleSelection, WorldModelConfig};
+use crate::replay::{Precision, ReplayConfig};
+
+/// The world model a config describes, for an environment with `num_actions` actions and an
+/// extractor emitting `obj_dim`-sized features.
+pub fn world_model_config(c: &Config, num_actions: usize, obj_dim: usize) -> WorldModelConfig {
+    let wm = &c.world_model;
+    WorldModelConfig {
+        modules: match wm.modules {
+            Modules::Both => ModuleSelection::Both,
+            Modules::Objects => ModuleSelection::Objects,
+            Modules::Visual => ModuleSelection::Visual,
+        },
+        num_objects: c.objects.names.len().max(1),
+        obj_dim: obj_dim.max(1),
+        num_actions,
+        obj_hidden: wm.object_hidden,
+        obj_embed: wm.object_embed,
+        obj_categoricals: wm.object_categoricals,
+        obj_classes: wm.object_classes,
+        image_size: c.env.image_size as usize,
+        image_channels: 3,
+        vis_stem_channels: wm.visual_channels,
+        vis_final_width: (c.env.image_size as usize) >> wm.visual_stages,
+        vis_categoricals: wm.visual_categoricals,
+        vis_classes: wm.visual_classes,
+        d_model: wm.d_model,
+        num_layers: wm.num_layers,
+        num_heads: wm.num_heads,
+        ffn_hidden: wm.ffn_hidden,
+        dropout: wm.dropout,
+        max_seq_len: wm.max_seq_len,
+        unimix: wm.unimix as f32,
+        reward_bins: wm.reward_bins,
+        reward_low: wm.reward_low as f32,
+        reward_high: wm.reward_high as f32,
+        free_bits: wm.free_bits as f32,
+        loss_weights: LossWeights {
+            reconstruction_objects: wm.reconstruction_weight as f32,
+            reconstruction_visual: wm.reconstruction_weight as f32,
+            reward: wm.reward_weight as f32,
+            termination: wm.termination_weight as f32,
+            dynamics: wm.dynamics_weight as f32,
+            representation: wm.representation_weight as f32,
+        },
+        lr: wm.learning_rate,
+        adam_eps: wm.adam_epsilon as f32,
+        adam_beta1: 0.9,
+        adam_beta2: 0.999,
+        grad_clip: wm.grad_clip as f32,
+    }
+}
+
+/// The actor-critic a config describes over `feature_dim` world-model features.
+pub fn agent_config(c: &Config, feature_dim: usize, space: ActionSpace) -> AgentConfig {
+    let a = &c.agent;
+    AgentConfig {
+        feature_dim,
+        policy: match space {
+            ActionSpace::Discrete(n) => PolicyKind::Categorical(n),
+            ActionSpace::MultiBinary(n) => PolicyKind::MultiBinary(n),
+        },
+        hidden: a.hidden,
+        layers: a.layers,
+        critic_bins: a.critic_bins,
+        critic_low: c.world_model.reward_low as f32,
+        critic_high: c.world_model.reward_high as f32,
+        gamma: a.gamma as f32,
+        lambda: a.lambda as f32,
+        entropy_coef: a.entropy_coef as f32,
+        lr: a.learning_rate,
+        adam_eps: a.adam_epsilon as f32,
+        grad_clip: a.grad_clip as f32,
+        slow_critic_decay: a.slow_critic_decay as f32,
+        return_norm_decay: a.return_norm_decay as f32,
+        return_percentile_low: a.return_percentile_low as f32,
+        return_percentile_high: a.return_percentile_high as f32,
+    }
+}
+
+/// The replay buffer a config describes.
+pub fn replay_config(c: &Config, obj_dim: usize) -> ReplayConfig {
+    let k = if c.world_model.modules.uses_objects() {
+        c.objects.names.len()
+    } else {
+        0
+    };
+    ReplayConfig {
+        capacity: c.train.replay_capacity as usize,
+        image_size: c.env.image_size as usize,
+        num_objects: k,
+        obj_dim: if k == 0 { 0 } else { obj_dim },
+        precision: Precision::F16,
+        recency_fraction: c.train.recency_fraction,
+        recency_base: c.train.recency_base,
+    }
+}
