@@ -535,8 +535,8 @@ impl ObjectExtractor for BuiltinExtractor {
 
         let dim = self.feature_dim();
         let mut out = ObjectFrame::new(k, dim);
-        for i in 0..k {
-            let Some(ci) = chosen[i] else {
+        for (i, &pick) in chosen.iter().enumerate() {
+            let Some(ci) = pick else {
                 self.tracks[i].present = false;
                 self.tracks[i].velocity = (0.0, 0.0);
                 continue;

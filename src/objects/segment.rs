@@ -56,8 +56,7 @@ impl Segmenter {
             while runs[start].y + gap + 1 < r.y {
                 start += 1;
             }
-            for j in start..i {
-                let q = runs[j];
+            for (j, &q) in runs.iter().enumerate().take(i).skip(start) {
                 let touches = if q.y == r.y {
                     r.x0 <= q.x1 + gap
                 } else {
