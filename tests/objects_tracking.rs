@@ -44,14 +44,28 @@ fn frames(game: &str, n: usize, seed: u64) -> Vec<(Frame, bool)> {
     out
 }
 
-fn check_against_rules(game: &str, min_coverage: f64, max_mean_err: f64) {
+/// How one object's extractor output compares with its rule over a run.
+struct Agreement {
+    name: String,
+    /// Frames in which the rule finds the object.
+    found: usize,
+    /// Of those, frames in which the extractor reports it present.
+    hit: usize,
+    /// Centroid distance over the `hit` frames, pixels.
+    mean: f64,
+    p95: f32,
+    /// Frames in which the extractor reports it but the rule finds nothing.
+    spurious: usize,
+}
+
+fn agreement(game: &str, n: usize) -> Vec<Agreement> {
     let set = annotations(game);
     let mut ex = BuiltinExtractor::new(&set, &BuiltinConfig::default()).unwrap();
     let rules = set.meta.rules_in_order();
     let k = set.num_objects();
     let (mut found, mut hit, mut spurious) = (vec![0usize; k], vec![0usize; k], vec![0usize; k]);
     let mut errs: Vec<Vec<f32>> = vec![Vec::new(); k];
-    for (frame, start) in frames(game, 500, 11) {
+    for (frame, start) in frames(game, n, 11) {
         if start {
             ex.reset();
         }
@@ -69,30 +83,48 @@ fn check_against_rules(game: &str, min_coverage: f64, max_mean_err: f64) {
             }
         }
     }
-    for i in 0..k {
-        let name = &set.names()[i];
-        let coverage = hit[i] as f64 / found[i].max(1) as f64;
-        let e = &mut errs[i];
-        e.sort_by(f32::total_cmp);
-        let mean = e.iter().map(|&v| v as f64).sum::<f64>() / e.len().max(1) as f64;
-        let p95 = e.get(e.len() * 95 / 100).copied().unwrap_or(0.0);
+    (0..k)
+        .map(|i| {
+            let e = &mut errs[i];
+            e.sort_by(f32::total_cmp);
+            let mean = e.iter().map(|&v| v as f64).sum::<f64>() / e.len().max(1) as f64;
+            let p95 = e.get(e.len() * 95 / 100).copied().unwrap_or(0.0);
+            Agreement {
+                name: set.names()[i].clone(),
+                found: found[i],
+                hit: hit[i],
+                mean,
+                p95,
+                spurious: spurious[i],
+            }
+        })
+        .collect()
+}
+
+fn check_against_rules(game: &str, min_coverage: f64, max_mean_err: f64) {
+    for a in agreement(game, 500) {
+        let Agreement {
+            name,
+            found,
+            hit,
+            mean,
+            p95,
+            spurious,
+        } = a;
+        let coverage = hit as f64 / found.max(1) as f64;
         println!(
             "{game}/{name}: rule finds it in {}/500 frames, extractor present in {} of those ({:.1}%), centroid error mean {mean:.2} px, p95 {p95:.2} px; present without the rule in {} of {} frames",
-            found[i],
-            hit[i],
+            found,
+            hit,
             100.0 * coverage,
-            spurious[i],
-            500 - found[i]
+            spurious,
+            500 - found
         );
         assert!(
-            spurious[i] * 20 <= (500 - found[i]).max(20),
-            "{game}/{name}: reported present in {} frames where its rule finds nothing",
-            spurious[i]
+            spurious * 20 <= (500 - found).max(20),
+            "{game}/{name}: reported present in {spurious} frames where its rule finds nothing"
         );
-        assert!(
-            found[i] >= 100,
-            "{game}/{name}: the rule should find it often"
-        );
+        assert!(found >= 100, "{game}/{name}: the rule should find it often");
         assert!(
             coverage >= min_coverage,
             "{game}/{name}: coverage {coverage:.3}"
@@ -101,6 +133,36 @@ fn check_against_rules(game: &str, min_coverage: f64, max_mean_err: f64) {
             mean <= max_mean_err,
             "{game}/{name}: mean error {mean:.2} px"
         );
+    }
+}
+
+/// The same measure for every shipped game, as a table (`cargo test --test objects_tracking
+/// -- --ignored --nocapture`); it asserts nothing, since several games' rules are weak.
+#[test]
+#[ignore]
+fn survey_of_all_games() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("annotations/atari");
+    let mut games: Vec<String> = std::fs::read_dir(root)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    games.sort();
+    println!("game/object: rule finds | extractor agrees | mean err px | p95 | extra");
+    for game in games {
+        for a in agreement(&game, 500) {
+            let Agreement {
+                name,
+                found,
+                hit,
+                mean,
+                p95,
+                spurious,
+            } = a;
+            println!(
+                "{game}/{name}: {found} | {hit} ({:.0}%) | {mean:.1} | {p95:.1} | {spurious}",
+                100.0 * hit as f64 / found.max(1) as f64
+            );
+        }
     }
 }
 

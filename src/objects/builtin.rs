@@ -1,7 +1,8 @@
 //! The built-in extractor: pure Rust, no model file, prompted by the annotation set.
 //!
 //! **Learning** (once, from the annotated frames): each object's palette (the colours covering
-//! at least `min_color_share` of its annotated pixels, the frame's background colour excluded),
+//! at least `min_color_share` of its annotated pixels, the frame's background colour excluded,
+//! plus its rule's colours when `objects.toml` has one),
 //! where to look (its rule's `region` in `objects.toml`, else the whole frame), and its size
 //! range (area and box of the components its palette forms inside its masks, widened by
 //! `size_slack` and by the rule's `min_area`/`max_area`). Its "home" is the mean annotated
@@ -14,15 +15,16 @@
 //! **Identity rule** (several identical objects, a row of enemies): every candidate goes to at
 //! most one object among those that share a palette colour. Objects seen in the previous frame
 //! are matched first, globally nearest pair first, each to the candidate nearest its predicted
-//! position (last centroid plus last velocity); then the others, in id order, each take the
-//! free candidate nearest to where they were last seen this episode (or to their home). So a
+//! position (last centroid plus last velocity) within `max_jump` pixels; then the others (and
+//! tracked ones with nothing in reach), in id order, each take the free candidate nearest to
+//! where they were last seen this episode (or to their home). So a
 //! tracked object keeps its identity while it stays nearer to its own prediction than to a
 //! twin's, a lost one re-appears where it was last seen, and ties go to the lower id and the
 //! earlier candidate in reading order. No candidate: the object is absent and its vector zero.
 //!
 //! **Feature** per object (`feature_dim = 8 + 3 * crop_side²`): presence (1), centre x / W,
 //! centre y / H, box width / W, box height / H, fill (area / box area), velocity x and y in
-//! pixels per step / 16 (0 on the first frame it is seen), then the object's pixels averaged
+//! pixels per step / 16 (0 on the first frame it is seen or re-acquired), then the object's pixels averaged
 //! over a `crop_side x crop_side` grid on its box, RGB in [0, 1] (cells without object pixels 0).
 
 use super::annotation::AnnotationSet;
@@ -45,6 +47,10 @@ pub struct BuiltinConfig {
     pub gap: usize,
     /// Plausible sizes run from (1 - slack) x the smallest to (1 + slack) x the largest seen.
     pub size_slack: f64,
+    /// Farthest (pixels) a tracked object may move between frames and stay tracked; beyond it
+    /// the object is re-acquired like a lost one, which stops a twin that vanished from
+    /// stealing a neighbour's candidate across the screen.
+    pub max_jump: f32,
 }
 
 impl Default for BuiltinConfig {
@@ -55,6 +61,7 @@ impl Default for BuiltinConfig {
             max_colors: 4,
             gap: 1,
             size_slack: 0.5,
+            max_jump: 32.0,
         }
     }
 }
@@ -122,8 +129,15 @@ impl BuiltinExtractor {
         let mut segmenter = Segmenter::default();
         for (i, name) in set.names().iter().enumerate() {
             let id = (i + 1) as u8;
-            let palette = learn_palette(set, id, config);
             let rule = rules[i];
+            let mut palette = learn_palette(set, id, config);
+            // A rule's colours join the palette: the person who wrote it saw the object over
+            // more than the annotated frames (colour cycles, damage flashes).
+            for c in rule.map(|r| r.colors.as_slice()).unwrap_or_default() {
+                if !palette.contains(c) {
+                    palette.push(*c);
+                }
+            }
             let region = rule
                 .and_then(|r| r.region)
                 .map(|[x0, y0, x1, y1]| BoundingBox {
@@ -209,6 +223,12 @@ impl BuiltinExtractor {
                 if let Some(m) = r.max_area {
                     model.max_area = model.max_area.max(m);
                 }
+                // The rule bounds only the area, so its extremes may take any shape.
+                let side = r
+                    .max_area
+                    .map_or(0, |m| (m as f64).sqrt().ceil() as usize * 2);
+                model.max_w = model.max_w.max(side);
+                model.max_h = model.max_h.max(side);
             }
             models.push(model);
         }
@@ -492,7 +512,8 @@ impl ObjectExtractor for BuiltinExtractor {
                     && chosen[j].is_some_and(|cj| overlaps(&cands[j][cj].bbox, &c.bbox))
             })
         };
-        // Tracked objects first, globally nearest (object, candidate) pair first.
+        // Tracked objects first, globally nearest (object, candidate) pair first, within reach.
+        let reach = self.config.max_jump * self.config.max_jump;
         let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
         for (i, t) in self.tracks.iter().enumerate() {
             if !t.present {
@@ -501,7 +522,10 @@ impl ObjectExtractor for BuiltinExtractor {
             let last = t.last.expect("a present track has a position");
             let predicted = (last.0 + t.velocity.0, last.1 + t.velocity.1);
             for (ci, c) in self.candidates[i].iter().enumerate() {
-                pairs.push((dist2(predicted, c.centroid()), i, ci));
+                let d = dist2(predicted, c.centroid());
+                if d <= reach {
+                    pairs.push((d, i, ci));
+                }
             }
         }
         pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
@@ -518,7 +542,9 @@ impl ObjectExtractor for BuiltinExtractor {
                 chosen[i] = Some(ci);
             }
         }
-        // Then everyone else, in id order, nearest to where it was last seen (or home).
+        // Then everyone else, in id order, nearest to where it was last seen (or home); a jump
+        // is not a velocity.
+        let mut reacquired = vec![false; k];
         for i in 0..k {
             if chosen[i].is_some() {
                 continue;
@@ -531,6 +557,7 @@ impl ObjectExtractor for BuiltinExtractor {
                 .map(|(ci, c)| (dist2(anchor, c.centroid()), ci))
                 .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             chosen[i] = best.map(|(_, ci)| ci);
+            reacquired[i] = true;
         }
 
         let dim = self.feature_dim();
@@ -544,7 +571,7 @@ impl ObjectExtractor for BuiltinExtractor {
             let c = &self.candidates[i][ci];
             let centroid = c.centroid();
             let t = self.tracks[i];
-            let vel = match (t.present, t.last) {
+            let vel = match (t.present && !reacquired[i], t.last) {
                 (true, Some(l)) => (centroid.0 - l.0, centroid.1 - l.1),
                 _ => (0.0, 0.0),
             };
