@@ -254,7 +254,7 @@ fn collect(
     };
     let want = rules.iter().filter(|r| r.is_some()).count();
     let mut out = Vec::with_capacity(n);
-    let mut frame = env.reset(Some(args.seed))?.frame;
+    env.reset(Some(args.seed))?;
     let mut t = 0u64;
     let mut since = 0usize;
     let mut taken_in_episode = 0;
@@ -272,18 +272,18 @@ fn collect(
         };
         t += 1;
         let step = env.step(&action)?;
-        frame = step.observation.frame;
+        let frame = step.observation.frame;
         since += 1;
         if since >= args.stride {
             let got = found(&frame);
             if got == want {
-                out.push(frame.clone());
+                out.push(frame);
                 best = None;
                 since = 0;
                 taken_in_episode += 1;
             } else {
                 if best.as_ref().is_none_or(|(b, _)| got > *b) {
-                    best = Some((got, frame.clone()));
+                    best = Some((got, frame));
                 }
                 if since >= 2 * args.stride {
                     out.push(best.take().expect("a best frame").1);
@@ -293,12 +293,11 @@ fn collect(
             }
         }
         if step.terminated || step.truncated || taken_in_episode >= per_episode {
-            frame = env.reset(None)?.frame;
+            env.reset(None)?;
             taken_in_episode = 0;
             since = 0;
             best = None;
         }
     }
-    let _ = frame;
     Ok(out)
 }
