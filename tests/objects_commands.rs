@@ -130,6 +130,31 @@ fn extract_reports_coverage_and_writes_a_gif() {
 }
 
 #[test]
+fn shipped_configs_find_their_annotations_from_any_directory() {
+    // The working directory has no annotations/: the set is found in the source tree.
+    let dir = tempfile::tempdir().unwrap();
+    let run = octorm_in(
+        dir.path(),
+        &[
+            "extract",
+            "--config",
+            "atari/boxing.toml",
+            "--steps",
+            "5",
+            "--out",
+            "ex",
+        ],
+    );
+    assert_eq!(run.code, 0, "stderr: {}", run.stderr);
+    assert!(
+        run.stdout.contains("white_boxer: 100.0% (6/6)"),
+        "{}",
+        run.stdout
+    );
+    assert!(dir.path().join("ex/extract.gif").is_file());
+}
+
+#[test]
 fn a_missing_annotation_set_is_an_error_naming_the_path() {
     let dir = tempfile::tempdir().unwrap();
     let run = octorm_in(
