@@ -126,8 +126,9 @@ pub struct TrainArgs {
     /// Run directory (default: `<logging.run_root>/<config name>-<timestamp>`).
     #[arg(long, value_name = "DIR", conflicts_with = "resume")]
     pub run_dir: Option<PathBuf>,
-    /// Continue the run in this directory from its latest checkpoint.
-    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "overrides"])]
+    /// Continue the run in this directory from its latest checkpoint (with
+    /// `--set train.total_steps=N` to extend it).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "config")]
     pub resume: Option<PathBuf>,
     /// Test hook: make the world-model loss NaN at this train step.
     #[arg(long, hide = true)]

@@ -371,11 +371,17 @@ impl ReplayBuffer {
         }
         let bools = |v: &[bool]| v.iter().map(|&b| u8::from(b)).collect::<Vec<u8>>();
         w.write_all(&bools(&self.presence))?;
-        self.actions.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
-        self.rewards.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
+        self.actions
+            .iter()
+            .try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
+        self.rewards
+            .iter()
+            .try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
         w.write_all(&bools(&self.terminated))?;
         w.write_all(&bools(&self.life_lost))?;
-        self.episode.iter().try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
+        self.episode
+            .iter()
+            .try_for_each(|x| w.write_all(&x.to_le_bytes()))?;
         w.into_inner().map_err(|e| e.into_error())?.sync_all()
     }
 
@@ -395,8 +401,20 @@ impl ReplayBuffer {
         let mut json = vec![0u8; u64::from_le_bytes(n).min(1 << 20) as usize];
         r.read_exact(&mut json)?;
         let h: Header = serde_json::from_slice(&json).map_err(|e| bad(e.to_string()))?;
-        let expect = (cfg.capacity, cfg.image_size, cfg.num_objects, cfg.obj_dim, cfg.precision);
-        let got = (h.capacity, h.image_size, h.num_objects, h.obj_dim, h.precision);
+        let expect = (
+            cfg.capacity,
+            cfg.image_size,
+            cfg.num_objects,
+            cfg.obj_dim,
+            cfg.precision,
+        );
+        let got = (
+            h.capacity,
+            h.image_size,
+            h.num_objects,
+            h.obj_dim,
+            h.precision,
+        );
         if expect != got {
             return Err(bad(format!(
                 "stored layout (capacity, image size, objects, feature dim, precision) {got:?} differs from the config's {expect:?}"

@@ -80,14 +80,18 @@ impl AgentConfig {
             out: LinearConfig::new(self.hidden, self.policy.num_logits()).init(device),
         };
         // DreamerV3 starts the critic at zero value: its output layer starts at zero.
-        let critic = Head {
+        let critic_head = || Head {
             body: Mlp::new(&widths, device),
             out: LinearConfig::new(self.hidden, self.critic_bins)
                 .with_initializer(Initializer::Zeros)
                 .init(device),
         };
+        let critic = critic_head();
+        // A separate module (its own parameter ids, so the optimiser never touches it) holding
+        // a copy of the critic's weights.
+        let slow_critic = ema(critic_head(), &critic, 0.0);
         ActorCritic {
-            slow_critic: critic.clone().no_grad(),
+            slow_critic,
             actor,
             critic,
         }
@@ -169,7 +173,11 @@ impl Agent {
     }
 
     /// Value estimates, `[..]` from features `[.., feature_dim]`, through `head`.
-    fn values<const D: usize, const E: usize>(&self, head: &Head, features: Tensor<D>) -> Tensor<E> {
+    fn values<const D: usize, const E: usize>(
+        &self,
+        head: &Head,
+        features: Tensor<D>,
+    ) -> Tensor<E> {
         let dims = features.dims();
         let n: usize = dims[..D - 1].iter().product();
         let logits = head.forward(features).reshape([n, self.config.critic_bins]);
@@ -212,7 +220,9 @@ impl Agent {
 
         let states = features.slice([0..b, 0..l, 0..f]).reshape([b * l, f]);
         let logits = self.nets.actor.forward(states.clone());
-        let log_probs = cfg.policy.log_prob(logits.clone(), traj.actions.clone(), b * l);
+        let log_probs = cfg
+            .policy
+            .log_prob(logits.clone(), traj.actions.clone(), b * l);
         let entropy = cfg.policy.entropy(logits).mean();
         let policy_loss = (log_probs * advantages.clone().reshape([b * l]))
             .mean()
@@ -246,12 +256,16 @@ impl Agent {
         )
         .into_data()
         .convert::<f32>()
-        .to_vec::<f32>()
+        .try_to_vec::<f32>()
         .expect("f32 scalars");
 
         // burn's optimiser takes the module by value; the clone shares the parameter tensors.
         let (mut nets, grad_norm) = self.optim.apply(self.nets.clone(), loss);
-        nets.slow_critic = ema(nets.slow_critic, &nets.critic, self.config.slow_critic_decay);
+        nets.slow_critic = ema(
+            nets.slow_critic,
+            &nets.critic,
+            self.config.slow_critic_decay,
+        );
         self.nets = nets;
 
         let names = [
@@ -290,8 +304,7 @@ impl ModuleMapper for Blend {
         let decay = self.decay;
         param.map(|slow| {
             let shape = slow.shape();
-            (slow.detach().mul_scalar(decay) + fast.reshape(shape).mul_scalar(1.0 - decay))
-                .detach()
+            (slow.detach().mul_scalar(decay) + fast.reshape(shape).mul_scalar(1.0 - decay)).detach()
         })
     }
 }
@@ -373,7 +386,10 @@ mod tests {
             "actor_critic/return_scale",
             "actor_critic/grad_norm",
         ] {
-            assert!(first.get(name).is_some_and(f32::is_finite), "{name}: {first:?}");
+            assert!(
+                first.get(name).is_some_and(f32::is_finite),
+                "{name}: {first:?}"
+            );
         }
         let (v0, v1) = (
             first.get("critic/value_loss").unwrap(),

@@ -114,7 +114,11 @@ impl PolicyKind {
                 let mut mask = 0u64;
                 for (i, &l) in logits.iter().enumerate() {
                     let p = 1.0 / (1.0 + (-f64::from(l)).exp());
-                    let on = if greedy { p > 0.5 } else { rng.random::<f64>() < p };
+                    let on = if greedy {
+                        p > 0.5
+                    } else {
+                        rng.random::<f64>() < p
+                    };
                     mask |= u64::from(on) << i;
                 }
                 mask
@@ -134,7 +138,9 @@ impl PolicyKind {
 fn argmax(v: &[f32]) -> usize {
     v.iter()
         .enumerate()
-        .fold((0, f32::NEG_INFINITY), |best, (i, &x)| if x > best.1 { (i, x) } else { best })
+        .fold((0, f32::NEG_INFINITY), |best, (i, &x)| {
+            if x > best.1 { (i, x) } else { best }
+        })
         .0
 }
 
@@ -145,7 +151,7 @@ mod tests {
     use rand::SeedableRng;
 
     fn close(a: Tensor<1>, b: &[f32]) {
-        let a = a.into_data().to_vec::<f32>().unwrap();
+        let a = a.into_data().try_to_vec::<f32>().unwrap();
         for (x, y) in a.iter().zip(b) {
             assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
         }
@@ -158,7 +164,10 @@ mod tests {
         let logits = Tensor::<2>::from_data(TensorData::new(vec![0.0, 3f32.ln()], [1, 2]), &device);
         let pk = PolicyKind::MultiBinary(2);
         let on_off = Tensor::<2, Int>::from_data(TensorData::new(vec![1i64, 0], [1, 2]), &device);
-        close(pk.log_prob(logits.clone(), on_off, 1), &[(0.5f32 * 0.25).ln()]);
+        close(
+            pk.log_prob(logits.clone(), on_off, 1),
+            &[(0.5f32 * 0.25).ln()],
+        );
         let h = |p: f32| -(p * p.ln() + (1.0 - p) * (1.0 - p).ln());
         close(pk.entropy(logits), &[h(0.5) + h(0.75)]);
     }
@@ -172,7 +181,10 @@ mod tests {
         );
         let pk = PolicyKind::Categorical(3);
         let a = Tensor::<2, Int>::from_data(TensorData::new(vec![2i64, 0], [2, 1]), &device);
-        close(pk.log_prob(logits.clone(), a, 2), &[0.5f32.ln(), (1.0f32 / 3.0).ln()]);
+        close(
+            pk.log_prob(logits.clone(), a, 2),
+            &[0.5f32.ln(), (1.0f32 / 3.0).ln()],
+        );
         let h1 = -(2.0 * 0.25 * 0.25f32.ln() + 0.5 * 0.5f32.ln());
         close(pk.entropy(logits), &[h1, 3f32.ln()]);
     }
@@ -188,7 +200,7 @@ mod tests {
             .sample(logits)
             .into_data()
             .convert::<i64>()
-            .to_vec()
+            .try_to_vec()
             .unwrap();
         let ones = a.iter().filter(|&&x| x == 1).count() as f64 / 4000.0;
         assert!((ones - 0.75).abs() < 0.03, "{ones}");

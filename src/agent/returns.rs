@@ -22,7 +22,11 @@ pub fn lambda_return(
 ) -> Tensor<2> {
     let [b, h] = rewards.dims();
     assert_eq!(continues.dims(), [b, h], "continues must match rewards");
-    assert_eq!(values.dims(), [b, h + 1], "values need one more step than rewards");
+    assert_eq!(
+        values.dims(),
+        [b, h + 1],
+        "values need one more step than rewards"
+    );
     let col = |x: &Tensor<2>, t: usize| x.clone().slice([0..b, t..t + 1]);
     let mut next = col(&values, h);
     let mut out = Vec::with_capacity(h);
@@ -66,7 +70,7 @@ impl ReturnNormalizer {
             .detach()
             .into_data()
             .convert::<f32>()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .expect("f32 returns");
         v.retain(|x| x.is_finite());
         if v.is_empty() {
@@ -117,7 +121,7 @@ mod tests {
             0.5,
         );
         // R_1 = 2 + 0 = 2; R_0 = 1 + 0.5 * (0.5 * 8 + 0.5 * 2) = 3.5
-        assert_eq!(r.into_data().to_vec::<f32>().unwrap(), [3.5, 2.0]);
+        assert_eq!(r.into_data().try_to_vec::<f32>().unwrap(), [3.5, 2.0]);
 
         // lambda = 1, no termination: discounted reward sum plus discounted bootstrap.
         let r = lambda_return(
@@ -127,7 +131,7 @@ mod tests {
             0.9,
             1.0,
         );
-        let got = r.into_data().to_vec::<f32>().unwrap();
+        let got = r.into_data().try_to_vec::<f32>().unwrap();
         let want = [1.0 + 0.9 + 0.81 + 7.29, 1.0 + 0.9 + 8.1, 1.0 + 9.0];
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() < 1e-5, "{got:?}");

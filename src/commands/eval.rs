@@ -32,7 +32,11 @@ pub fn reference_scores(rom: &str) -> Option<(f64, f64)> {
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     let ckpt = checkpoint::resolve(&args.checkpoint)?;
     let meta = checkpoint::load_meta(&ckpt)?;
-    let cfg = config::parse(&ckpt.join("meta.json").display().to_string(), &meta.config, &[])?;
+    let cfg = config::parse(
+        &ckpt.join("meta.json").display().to_string(),
+        &meta.config,
+        &[],
+    )?;
     let device = args
         .device
         .open()
@@ -98,7 +102,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
                     .policy_logits(f)
                     .into_data()
                     .convert::<f32>()
-                    .to_vec::<f32>()
+                    .try_to_vec::<f32>()
                     .expect("f32 logits");
                 agent.config.policy.sample_host(&logits, greedy, &mut rng) as i64
             };
@@ -121,7 +125,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     let n = returns.len() as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-    println!("mean return {mean:.2} ± {std:.2} over {} episodes", returns.len());
+    println!(
+        "mean return {mean:.2} ± {std:.2} over {} episodes",
+        returns.len()
+    );
     let hns = (cfg.env.kind == EnvKind::Atari)
         .then(|| reference_scores(&cfg.env.game))
         .flatten()

@@ -4,5 +4,5 @@ pub mod annotate;
 pub mod devices;
 pub mod env;
 pub mod eval;
-pub mod train;
 pub mod extract;
+pub mod train;

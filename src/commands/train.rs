@@ -11,28 +11,38 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
-    let (config, name) = match (&args.resume, &args.config) {
+    // `record` is the config as the run records it; `config` what this invocation trains with
+    // (they differ only in train.total_steps when a resumed run is extended).
+    let (config, record, name) = match (&args.resume, &args.config) {
         (Some(resume), _) => {
             // The run's own resolved config: a resumed run must train exactly as it started.
             let ckpt = checkpoint::resolve(resume)?;
             let meta = checkpoint::load_meta(&ckpt)?;
             let source = ckpt.join("meta.json").display().to_string();
-            let config = config::parse(&source, &meta.config, &[])?;
+            let original = config::parse(&source, &meta.config, &[])?;
+            let extended = config::parse(&source, &meta.config, &args.overrides)?;
+            let mut same = extended.clone();
+            same.train.total_steps = original.train.total_steps;
+            if same != original {
+                anyhow::bail!(
+                    "--resume continues a run with its own config; only --set train.total_steps=N (to extend it) may be given"
+                );
+            }
             let name = resume
                 .file_name()
                 .map_or("run".into(), |n| n.to_string_lossy().into_owned());
-            (config, name)
+            (extended, resolved_toml(&original), name)
         }
         (None, Some(path)) => {
             let loaded = config::load(path, &args.overrides)?;
             let name = Path::new(path)
                 .file_stem()
                 .map_or("run".into(), |s| s.to_string_lossy().into_owned());
-            (loaded.config, name)
+            let record = resolved_toml(&loaded.config);
+            (loaded.config, record, name)
         }
         (None, None) => unreachable!("clap requires --config without --resume"),
     };
-    let resolved = resolved_toml(&config);
     let device = args
         .device
         .open()
@@ -69,7 +79,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
             config::Modules::Visual => "visual-only",
         }
     );
-    let summary = train::train(&config, &resolved, &opts)?;
+    let summary = train::train(&config, &record, &opts)?;
     println!(
         "{} after {} env steps, {} train steps, {} episodes",
         if summary.interrupted {

@@ -43,7 +43,9 @@ pub struct Meta {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("no checkpoint at {0}: expected a checkpoint directory (with meta.json), a run directory or its checkpoints/ directory")]
+    #[error(
+        "no checkpoint at {0}: expected a checkpoint directory (with meta.json), a run directory or its checkpoints/ directory"
+    )]
     NotFound(PathBuf),
     #[error("cannot read {path}")]
     Read {
@@ -124,6 +126,13 @@ pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoi
     s.world_model
         .save_into(&mut SafetensorsStore::from_file(&p).overwrite(true))
         .map_err(|e| corrupt(&p, e.to_string()))?;
+    if let Some(ms) = std::env::var("OCTORM_TEST_CHECKPOINT_PAUSE_MS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        // Test hook: hold a half-written checkpoint long enough for a test to kill the process.
+        std::thread::sleep(std::time::Duration::from_millis(ms));
+    }
     let p = tmp.join("agent.safetensors");
     s.agent
         .save_into(&mut SafetensorsStore::from_file(&p).overwrite(true))

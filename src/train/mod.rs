@@ -10,7 +10,9 @@ use crate::agent::policy::PolicyKind;
 use crate::agent::{Agent, AgentConfig, Trajectories};
 use crate::config::{Config, EnvKind};
 use crate::env::{self, Action, ActionSpace, AreaResize, Env, Frame};
-use crate::model::{Latents, Observation, WorldModel, WorldModelBatch, WorldModelConfig, WorldModelOptimizer};
+use crate::model::{
+    Latents, Observation, WorldModel, WorldModelBatch, WorldModelConfig, WorldModelOptimizer,
+};
 use crate::objects::{self, ObjectExtractor};
 use crate::replay::{Batch, ReplayBuffer, Transition};
 use anyhow::{Context, bail};
@@ -128,9 +130,10 @@ fn to_observation(b: &Batch, cfg: &WorldModelConfig, device: &Device) -> Observa
                 device,
             )
         }),
-        frames: cfg.modules.has_visual().then(|| {
-            Tensor::from_data(TensorData::new(b.frames.clone(), [n, t, 3, s, s]), device)
-        }),
+        frames: cfg
+            .modules
+            .has_visual()
+            .then(|| Tensor::from_data(TensorData::new(b.frames.clone(), [n, t, 3, s, s]), device)),
     }
 }
 
@@ -196,7 +199,9 @@ impl Actor {
         let hidden = wm.observe(&Latents::cat_time(hist), actions, &mut cache);
         let [_, t, slots, d] = hidden.dims();
         let last = hidden.slice([0..1, t - 1..t, 0..slots, 0..d]);
-        let features = wm.features(&latents, last).reshape([1, wm.config().feature_dim()]);
+        let features = wm
+            .features(&latents, last)
+            .reshape([1, wm.config().feature_dim()]);
         let logits = agent
             .nets
             .actor
@@ -204,7 +209,7 @@ impl Actor {
             .forward(features)
             .into_data()
             .convert::<f32>()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .expect("f32 logits");
         let action = agent.config.policy.sample_host(&logits, greedy, rng);
         (action, latents)
@@ -223,7 +228,12 @@ pub fn single_observation(p: &Perceived, cfg: &WorldModelConfig, device: &Device
     let s = cfg.image_size;
     let mut chw = Vec::with_capacity(3 * s * s);
     for ch in 0..3 {
-        chw.extend(p.frame[ch..].iter().step_by(3).map(|&v| f32::from(v) / 255.0));
+        chw.extend(
+            p.frame[ch..]
+                .iter()
+                .step_by(3)
+                .map(|&v| f32::from(v) / 255.0),
+        );
     }
     Observation {
         objects: cfg.modules.has_objects().then(|| {
@@ -252,7 +262,8 @@ pub fn imagine(
     let cfg = wm.config();
     let (n, c) = (context.batch, context.len);
     let obs = to_observation(context, cfg, device);
-    let actions = Tensor::<2, Int>::from_data(TensorData::new(context.actions.clone(), [n, c]), device);
+    let actions =
+        Tensor::<2, Int>::from_data(TensorData::new(context.actions.clone(), [n, c]), device);
     let mut state = wm.start_imagination(&obs, actions);
     let mut features = vec![wm.state_features(&state)];
     let (mut acts, mut rewards, mut conts) = (Vec::new(), Vec::new(), Vec::new());
@@ -263,7 +274,12 @@ pub fn imagine(
         acts.push(a.reshape([n, 1]));
         rewards.push(step.reward.reshape([n, 1]));
         // Binary continuation, as the reference: the step terminates where p > 0.5.
-        conts.push(step.termination_prob.lower_elem(0.5).float().reshape([n, 1]));
+        conts.push(
+            step.termination_prob
+                .lower_elem(0.5)
+                .float()
+                .reshape([n, 1]),
+        );
         features.push(wm.state_features(&state));
     }
     let features: Vec<Tensor<3>> = features.into_iter().map(|f| f.unsqueeze_dim(1)).collect();
@@ -291,7 +307,9 @@ pub fn train(
     let num_actions = match space {
         ActionSpace::Discrete(n) => n,
         ActionSpace::MultiBinary(_) => {
-            bail!("training with multi-binary action spaces needs a world model over key states, which octorm does not have yet")
+            bail!(
+                "training with multi-binary action spaces needs a world model over key states, which octorm does not have yet"
+            )
         }
     };
     let mut perception = Perception::new(config, env.as_ref())?;
@@ -364,7 +382,11 @@ pub fn train(
     };
     rd.log(&format!(
         "{} {}: env {}; objects: {}; world model {:?} (feature dim {}); device {:?}",
-        if opts.resume.is_some() { "resume" } else { "start" },
+        if opts.resume.is_some() {
+            "resume"
+        } else {
+            "start"
+        },
         run_path.display(),
         env.describe(),
         perception.describe(),
@@ -524,7 +546,10 @@ pub fn train(
                     (meta.env_steps - start_steps) as f64 / elapsed,
                 ));
                 values.push(("train/steps_per_second", meta.train_steps as f64 / elapsed));
-                values.push(("train/seconds_per_train_step", train_time / meta.train_steps as f64));
+                values.push((
+                    "train/seconds_per_train_step",
+                    train_time / meta.train_steps as f64,
+                ));
                 values.push((
                     "env/seconds_per_env_step",
                     act_time / (meta.env_steps - start_steps).max(1) as f64,
@@ -536,7 +561,9 @@ pub fn train(
         if meta.env_steps % t.checkpoint_every == 0 {
             meta.rng = rng.clone();
             meta.normalizer = agent.normalizer.clone();
-            last_ckpt = Some(save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay)?);
+            last_ckpt = Some(save_checkpoint(
+                &rd, &meta, &wm, &wm_optim, &agent, &replay,
+            )?);
         }
         if meta.env_steps % config.logging.log_every.max(1) == 0 || bar.is_some() {
             let mean = if recent.is_empty() {
@@ -558,7 +585,10 @@ pub fn train(
                 None => {
                     let sps = (meta.env_steps - start_steps) as f64
                         / started.elapsed().as_secs_f64().max(1e-9);
-                    println!("step {}/{} ({sps:.1} steps/s)  {msg}", meta.env_steps, t.total_steps);
+                    println!(
+                        "step {}/{} ({sps:.1} steps/s)  {msg}",
+                        meta.env_steps, t.total_steps
+                    );
                 }
             }
         }
@@ -571,7 +601,11 @@ pub fn train(
     let final_ckpt = save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay)?;
     rd.log(&format!(
         "{} at step {}; checkpoint {}",
-        if interrupted { "interrupted" } else { "finished" },
+        if interrupted {
+            "interrupted"
+        } else {
+            "finished"
+        },
         meta.env_steps,
         final_ckpt.display()
     ));

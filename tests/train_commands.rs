@@ -1,0 +1,319 @@
+//! `octorm train` and `octorm eval` end to end on the toy game, with a tiny model on flex.
+
+mod common;
+use common::{Run, octorm};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const TINY: &[&str] = &[
+    "--set",
+    "train.warmup_steps=100",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.batch_length=8",
+    "--set",
+    "train.imagine_batch_size=8",
+    "--set",
+    "train.imagine_context=2",
+    "--set",
+    "train.imagine_horizon=4",
+    "--set",
+    "train.env_context=4",
+    "--set",
+    "train.checkpoint_every=150",
+    "--set",
+    "train.train_ratio=0.25",
+    "--set",
+    "train.replay_capacity=1000",
+    "--set",
+    "world_model.d_model=32",
+    "--set",
+    "world_model.ffn_hidden=64",
+    "--set",
+    "world_model.num_heads=2",
+    "--set",
+    "world_model.object_hidden=32",
+    "--set",
+    "world_model.object_embed=16",
+    "--set",
+    "world_model.visual_channels=4",
+    "--set",
+    "world_model.max_seq_len=16",
+    "--set",
+    "agent.hidden=32",
+    "--set",
+    "agent.layers=1",
+    "--set",
+    "logging.log_every=10",
+];
+
+fn train_args<'a>(run_dir: &'a str, steps: &'a str) -> Vec<&'a str> {
+    let mut a = vec![
+        "train",
+        "--config",
+        "toy/catch.toml",
+        "--device",
+        "flex",
+        "--run-dir",
+        run_dir,
+        "--set",
+        steps,
+    ];
+    a.extend_from_slice(TINY);
+    a
+}
+
+fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn ok(run: &Run) {
+    assert_eq!(
+        run.code, 0,
+        "stdout:\n{}\nstderr:\n{}",
+        run.stdout, run.stderr
+    );
+}
+
+#[test]
+fn train_resume_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let rd = run_dir.to_str().unwrap();
+    ok(&octorm(&train_args(rd, "train.total_steps=300")));
+
+    let m = metrics(&run_dir);
+    let episodes: Vec<_> = m.iter().filter(|v| v["kind"] == "episode").collect();
+    let trains: Vec<_> = m.iter().filter(|v| v["kind"] == "train").collect();
+    assert!(!episodes.is_empty(), "no episode lines");
+    assert!(!trains.is_empty(), "no train lines");
+    for key in [
+        "world_model/total_loss",
+        "world_model/reward_loss",
+        "world_model/kl_visual",
+        "actor/entropy",
+        "critic/value_loss",
+        "actor_critic/return_scale",
+        "env/steps_per_second",
+        "train/steps_per_second",
+    ] {
+        assert!(trains[0][key].is_number(), "{key} missing in {}", trains[0]);
+    }
+    assert!(run_dir.join("config.toml").is_file());
+    assert!(run_dir.join("train.log").is_file());
+    let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step-000000300");
+
+    // Resume, extending the run: it continues from step 300, it does not start over.
+    let run = octorm(&[
+        "train",
+        "--resume",
+        rd,
+        "--set",
+        "train.total_steps=400",
+        "--device",
+        "flex",
+    ]);
+    ok(&run);
+    assert!(
+        run.stdout.contains("finished after 400 env steps"),
+        "{}",
+        run.stdout
+    );
+    let m = metrics(&run_dir);
+    let last = m.iter().map(|v| v["step"].as_u64().unwrap()).max().unwrap();
+    assert!(last > 300, "{last}");
+    let resumed_train = m.iter().filter(|v| v["kind"] == "train").count();
+    assert!(resumed_train > trains.len());
+    // Anything but total_steps is refused on resume.
+    let run = octorm(&["train", "--resume", rd, "--set", "agent.hidden=64"]);
+    assert_ne!(run.code, 0);
+    assert!(
+        run.stderr.contains("only --set train.total_steps"),
+        "{}",
+        run.stderr
+    );
+
+    // Eval reads the checkpoint back and writes eval.json and the video.
+    let gif = dir.path().join("eval.gif");
+    let run = octorm(&[
+        "eval",
+        "--checkpoint",
+        rd,
+        "--episodes",
+        "2",
+        "--device",
+        "flex",
+        "--video",
+        gif.to_str().unwrap(),
+    ]);
+    ok(&run);
+    assert!(run.stdout.contains("mean return"), "{}", run.stdout);
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("checkpoints/step-000000400/eval.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["episodes"], 2);
+    assert_eq!(report["returns"].as_array().unwrap().len(), 2);
+    assert!(
+        report["human_normalised_score"].is_null(),
+        "no HNS for the toy game"
+    );
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+}
+
+#[test]
+fn nan_loss_stops_with_a_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = train_args(run_dir.to_str().unwrap(), "train.total_steps=300");
+    args.extend_from_slice(&["--inject-nan-at", "20"]);
+    let run = octorm(&args);
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    assert!(
+        run.stderr.contains("is not finite (NaN or inf)"),
+        "{}",
+        run.stderr
+    );
+    assert!(
+        run.stderr.contains("the last good checkpoint is"),
+        "{}",
+        run.stderr
+    );
+    assert!(!run.stderr.contains("panicked"), "{}", run.stderr);
+    // The checkpoint it names is still the latest, and loads.
+    let run = octorm(&[
+        "eval",
+        "--checkpoint",
+        run_dir.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--device",
+        "flex",
+    ]);
+    ok(&run);
+    assert!(run.stdout.contains("step-000000150"), "{}", run.stdout);
+}
+
+#[test]
+fn sigkill_during_a_checkpoint_keeps_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_octorm"))
+        .args(train_args(
+            run_dir.to_str().unwrap(),
+            "train.total_steps=300",
+        ))
+        .env("OCTORM_TEST_CHECKPOINT_PAUSE_MS", "3000")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let ckpts = run_dir.join("checkpoints");
+    let deadline = Instant::now() + Duration::from_secs(240);
+    let half_written = loop {
+        assert!(Instant::now() < deadline, "second checkpoint never started");
+        let tmp = std::fs::read_dir(&ckpts).ok().and_then(|d| {
+            d.flatten()
+                .map(|e| e.path())
+                .find(|p| p.to_string_lossy().contains(".tmp-step-000000300"))
+        });
+        if let Some(tmp) = tmp {
+            break tmp;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    child.kill().unwrap(); // SIGKILL on Unix
+    child.wait().unwrap();
+    assert!(half_written.exists(), "the kill landed mid-write");
+    assert_eq!(
+        std::fs::read_to_string(ckpts.join("latest"))
+            .unwrap()
+            .trim(),
+        "step-000000150"
+    );
+    let run = octorm(&[
+        "eval",
+        "--checkpoint",
+        run_dir.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--device",
+        "flex",
+    ]);
+    ok(&run);
+    // And training resumes from it.
+    let run = octorm(&[
+        "train",
+        "--resume",
+        run_dir.to_str().unwrap(),
+        "--device",
+        "flex",
+    ]);
+    ok(&run);
+    assert!(
+        run.stdout.contains("finished after 300 env steps"),
+        "{}",
+        run.stdout
+    );
+}
+
+#[test]
+fn broken_checkpoints_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    ok(&octorm(&train_args(
+        run_dir.to_str().unwrap(),
+        "train.total_steps=150",
+    )));
+    let ckpt = run_dir.join("checkpoints/step-000000150");
+
+    let eval = |p: &Path| {
+        octorm(&[
+            "eval",
+            "--checkpoint",
+            p.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--device",
+            "flex",
+        ])
+    };
+    // Truncated weights.
+    let w = ckpt.join("world_model.safetensors");
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 3]).unwrap();
+    let run = eval(&ckpt);
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    assert!(
+        run.stderr.contains("world_model.safetensors"),
+        "{}",
+        run.stderr
+    );
+    assert!(!run.stderr.contains("panicked"), "{}", run.stderr);
+    std::fs::write(&w, &bytes).unwrap();
+
+    // A foreign meta.json.
+    let meta = ckpt.join("meta.json");
+    let good = std::fs::read(&meta).unwrap();
+    std::fs::write(&meta, br#"{"format": "something-else"}"#).unwrap();
+    let run = eval(&ckpt);
+    assert!(
+        run.stderr.contains("is not an octorm checkpoint"),
+        "{}",
+        run.stderr
+    );
+    // A truncated one.
+    std::fs::write(&meta, &good[..good.len() / 2]).unwrap();
+    let run = eval(&ckpt);
+    assert!(run.stderr.contains("may be truncated"), "{}", run.stderr);
+    // Nothing there at all.
+    let run = eval(&dir.path().join("nothing"));
+    assert!(run.stderr.contains("no checkpoint at"), "{}", run.stderr);
+}
