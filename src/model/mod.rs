@@ -4,6 +4,25 @@
 //!
 //! One code path serves the three module configurations of the paper (objects only, visual only
 //! = STORM, both = OC-STORM); see [`ModuleSelection`].
+//!
+//! # Use
+//!
+//! ```text
+//! let cfg = WorldModelConfig::paper(ModuleSelection::Both, k, obj_dim, num_actions);
+//! let mut model = cfg.init(&device.autodiff());
+//! let mut optim = WorldModelOptimizer::new(&cfg);
+//! // training: batch = WorldModelBatch { observation, actions, rewards, terminations }
+//! let (next, stats) = optim.step(model, &batch);   // stats.losses: named scalars
+//! model = next;
+//! // imagination, on the inference copy (no dropout, no graph):
+//! let frozen = model.valid();
+//! let mut state = frozen.start_imagination(&context_observation, context_actions);
+//! for _ in 0..horizon {
+//!     let features = frozen.state_features(&state);         // [batch, cfg.feature_dim()]
+//!     let actions = policy(features);                       // [batch] Int
+//!     let step = frozen.imagine_step(&mut state, actions);  // reward, termination_prob
+//! }
+//! ```
 
 pub mod bench;
 pub mod config;
