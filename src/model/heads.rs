@@ -167,8 +167,7 @@ impl QueryHead {
         let [b, t, n, d] = hidden.dims();
         let query = self.query.val().reshape([1, 1, d]).expand([b * t, 1, d]);
         let tokens = Tensor::cat(vec![query, hidden.reshape([b * t, n, d])], 1);
-        let attended = self.block.forward(tokens, None);
-        let own = attended.slice([0..b * t, 0..1]).reshape([b, t, d]);
+        let own = self.block.forward_leading(tokens, 1).reshape([b, t, d]);
         self.out.forward(own)
     }
 }

@@ -101,22 +101,10 @@ impl AttentionBlock {
         past: Option<KeyValues>,
         mask_bias: Option<Tensor<2>>,
     ) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
-        let [s, l, d] = x.dims();
-        assert_eq!(
-            d, self.d_model,
-            "attention input has width {d}, expected {}",
-            self.d_model
-        );
-        let h = self.num_heads;
-        let dk = d / h;
-        let split = |t: Tensor<3>| t.reshape([s, l, h, dk]).swap_dims(1, 2);
-
-        let mut qkv = self.qkv.forward(x.clone()).chunk(3, 2);
-        let v = split(qkv.pop().unwrap());
-        let k = split(qkv.pop().unwrap());
-        let q = split(qkv.pop().unwrap());
+        let (q, k, v) = self.project(x.clone());
         let (k, v) = match past {
             Some((pk, pv)) => {
+                let s = q.dims()[0];
                 assert_eq!(
                     pk.dims()[0],
                     s,
@@ -127,11 +115,56 @@ impl AttentionBlock {
             }
             None => (k, v),
         };
-        let total = k.dims()[2];
+        let y = self.attend(x, q, k.clone(), v.clone(), mask_bias);
+        (y, k, v)
+    }
 
-        let mut scores = q
-            .matmul(k.clone().swap_dims(2, 3))
-            .div_scalar((dk as f32).sqrt());
+    /// Outputs of the first `n_out` positions only, each attending over all positions (no
+    /// mask). Equal to `forward(x, None)` cut to those positions, without the query,
+    /// output-projection and feed-forward work for the others; a query-token head reads one.
+    ///
+    /// # Shapes
+    /// - `x`: `[sequences, len, d_model]`
+    /// - output: `[sequences, n_out, d_model]`
+    pub fn forward_leading(&self, x: Tensor<3>, n_out: usize) -> Tensor<3> {
+        let [s, l, d] = x.dims();
+        assert!(n_out <= l, "{n_out} outputs asked of {l} positions");
+        let (q, k, v) = self.project(x.clone());
+        let h = self.num_heads;
+        let q = q.slice([0..s, 0..h, 0..n_out]);
+        self.attend(x.slice([0..s, 0..n_out, 0..d]), q, k, v, None)
+    }
+
+    /// Queries, keys and values, `[sequences, heads, len, head_dim]` each.
+    fn project(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let [s, l, d] = x.dims();
+        assert_eq!(
+            d, self.d_model,
+            "attention input has width {d}, expected {}",
+            self.d_model
+        );
+        let h = self.num_heads;
+        let split = |t: Tensor<3>| t.reshape([s, l, h, d / h]).swap_dims(1, 2);
+        let mut qkv = self.qkv.forward(x).chunk(3, 2);
+        let v = split(qkv.pop().unwrap());
+        let k = split(qkv.pop().unwrap());
+        let q = split(qkv.pop().unwrap());
+        (q, k, v)
+    }
+
+    /// Attention of `q` over `k`/`v`, output projection, residual with `residual`, norm and
+    /// feed-forward.
+    fn attend(
+        &self,
+        residual: Tensor<3>,
+        q: Tensor<4>,
+        k: Tensor<4>,
+        v: Tensor<4>,
+        mask_bias: Option<Tensor<2>>,
+    ) -> Tensor<3> {
+        let [s, h, l, dk] = q.dims();
+        let total = k.dims()[2];
+        let mut scores = q.matmul(k.swap_dims(2, 3)).div_scalar((dk as f32).sqrt());
         if let Some(bias) = mask_bias {
             assert_eq!(
                 bias.dims(),
@@ -141,10 +174,9 @@ impl AttentionBlock {
             scores = scores + bias.reshape([1, 1, l, total]);
         }
         let weights = self.attn_dropout.forward(softmax(scores, 3));
-        let context = weights.matmul(v.clone()).swap_dims(1, 2).reshape([s, l, d]);
+        let context = weights.matmul(v).swap_dims(1, 2).reshape([s, l, h * dk]);
         let y = self.out_dropout.forward(self.out.forward(context));
-        let y = self.ffn.forward(self.norm.forward(x + y));
-        (y, k, v)
+        self.ffn.forward(self.norm.forward(residual + y))
     }
 }
 
@@ -386,6 +418,25 @@ mod tests {
             allowed,
             vec![true, true, true, true, false, true, true, true, true, true]
         );
+    }
+
+    #[test]
+    fn leading_outputs_match_the_full_block() {
+        let device = Device::flex();
+        device.seed(4);
+        let block = AttentionBlockConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+        }
+        .init(&device);
+        let x = Tensor::<3>::random([5, 4, 16], Distribution::Normal(0.0, 1.0), &device);
+        let full = block.forward(x.clone(), None).slice([0..5, 0..1]);
+        let leading = block.forward_leading(x, 1);
+        assert_eq!(leading.dims(), [5, 1, 16]);
+        let diff = (full - leading).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "max abs diff {diff}");
     }
 
     #[test]
