@@ -37,6 +37,7 @@ impl ModuleSelection {
 
 /// Weights of the terms of the world-model loss.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct LossWeights {
     /// Object-feature reconstruction.
     pub reconstruction_objects: f32,
@@ -65,8 +66,10 @@ impl Default for LossWeights {
     }
 }
 
-/// Everything that determines the world model and its update.
+/// Everything that determines the world model and its update. Fields missing when
+/// deserialising take the paper's value.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct WorldModelConfig {
     /// Objects, visual, or both.
     pub modules: ModuleSelection,
@@ -389,6 +392,19 @@ mod tests {
         let objects = WorldModelConfig::paper(ModuleSelection::Objects, 3, 256, 6);
         assert_eq!(objects.tokens_per_step(), 3);
         assert_eq!(objects.feature_dim(), 3 * (256 + 256));
+    }
+
+    #[test]
+    fn missing_fields_take_paper_values() {
+        let cfg: WorldModelConfig =
+            serde_json::from_str(r#"{"modules": "visual", "num_actions": 6}"#).unwrap();
+        assert_eq!(cfg.modules, ModuleSelection::Visual);
+        assert_eq!(cfg.num_actions, 6);
+        assert_eq!(cfg.d_model, 256);
+        assert_eq!(cfg.loss_weights.dynamics, 0.5);
+        let round: WorldModelConfig =
+            serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(round, cfg);
     }
 
     #[test]
