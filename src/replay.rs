@@ -491,7 +491,7 @@ mod tests {
         buf.push(Transition {
             frame: &frame,
             objects: &objects,
-            presence: &[true, n % 2 == 0],
+            presence: &[true, n.is_multiple_of(2)],
             action: n,
             reward: n as f32 * 0.5,
             terminated: false,
