@@ -134,27 +134,9 @@ pub struct ObjectsSection {
     pub annotations: Option<PathBuf>,
 }
 
-/// Which input modules the world model uses; all three share one code path.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Modules {
-    /// Object features and pixels (OC-STORM).
-    #[default]
-    Both,
-    /// Object features only.
-    Objects,
-    /// Pixels only (STORM).
-    Visual,
-}
-
-impl Modules {
-    pub fn uses_objects(self) -> bool {
-        matches!(self, Modules::Both | Modules::Objects)
-    }
-    pub fn uses_visual(self) -> bool {
-        matches!(self, Modules::Both | Modules::Visual)
-    }
-}
+/// Which input modules the world model uses (`"both"`, `"objects"`, `"visual"`); the model's
+/// own type, so the setting means exactly what the model does with it.
+pub use crate::model::ModuleSelection as Modules;
 
 /// `[world_model]`: categorical VAEs, the spatial-temporal transformer, heads, losses, optimiser.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

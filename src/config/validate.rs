@@ -138,7 +138,7 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
     // [objects]
     let o = &c.objects;
     let wm = &c.world_model;
-    if wm.modules.uses_objects() {
+    if wm.modules.has_objects() {
         v.check(!o.names.is_empty(), "objects.names", || {
             format!(
                 "the object module is on (world_model.modules = \"{}\") but no objects are named; \

@@ -51,7 +51,7 @@ pub struct Perceived {
 impl Perception {
     pub fn new(cfg: &Config, env: &dyn Env) -> anyhow::Result<Self> {
         let side = cfg.env.image_size as usize;
-        let extractor = if cfg.world_model.modules.uses_objects() {
+        let extractor = if cfg.world_model.modules.has_objects() {
             Some(
                 objects::build(&cfg.objects)
                     .context("cannot build the object extractor")?

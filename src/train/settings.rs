@@ -2,9 +2,9 @@
 
 use crate::agent::AgentConfig;
 use crate::agent::policy::PolicyKind;
-use crate::config::{Config, Modules};
+use crate::config::Config;
 use crate::env::ActionSpace;
-use crate::model::{LossWeights, ModuleSelection, WorldModelConfig};
+use crate::model::{LossWeights, WorldModelConfig};
 use crate::replay::{Precision, ReplayConfig};
 
 /// The world model a config describes, for an environment with `num_actions` actions and an
@@ -12,11 +12,7 @@ use crate::replay::{Precision, ReplayConfig};
 pub fn world_model_config(c: &Config, num_actions: usize, obj_dim: usize) -> WorldModelConfig {
     let wm = &c.world_model;
     WorldModelConfig {
-        modules: match wm.modules {
-            Modules::Both => ModuleSelection::Both,
-            Modules::Objects => ModuleSelection::Objects,
-            Modules::Visual => ModuleSelection::Visual,
-        },
+        modules: wm.modules,
         num_objects: c.objects.names.len().max(1),
         obj_dim: obj_dim.max(1),
         num_actions,
@@ -86,7 +82,7 @@ pub fn agent_config(c: &Config, feature_dim: usize, space: ActionSpace) -> Agent
 
 /// The replay buffer a config describes.
 pub fn replay_config(c: &Config, obj_dim: usize) -> ReplayConfig {
-    let k = if c.world_model.modules.uses_objects() {
+    let k = if c.world_model.modules.has_objects() {
         c.objects.names.len()
     } else {
         0
