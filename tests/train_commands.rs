@@ -317,3 +317,41 @@ fn broken_checkpoints_are_clear_errors() {
     let run = eval(&dir.path().join("nothing"));
     assert!(run.stderr.contains("no checkpoint at"), "{}", run.stderr);
 }
+
+#[test]
+fn ctrl_c_checkpoints_and_exits_130() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = train_args(run_dir.to_str().unwrap(), "train.total_steps=100000");
+    args.extend_from_slice(&["--set", "train.checkpoint_every=100000"]);
+    let child = Command::new(env!("CARGO_BIN_EXE_octorm"))
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until it is training, then interrupt it as a terminal's Ctrl-C would.
+    let metrics = run_dir.join("metrics.jsonl");
+    let deadline = Instant::now() + Duration::from_secs(240);
+    while !std::fs::read_to_string(&metrics).is_ok_and(|m| m.contains("\"train\"")) {
+        assert!(Instant::now() < deadline, "training never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(130), "{stdout}");
+    assert!(stdout.contains("interrupted after"), "{stdout}");
+    let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
+    assert!(
+        run_dir
+            .join("checkpoints")
+            .join(latest.trim())
+            .join("meta.json")
+            .is_file()
+    );
+}
