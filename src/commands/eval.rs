@@ -4,15 +4,13 @@ use crate::agent::Agent;
 use crate::cli::EvalArgs;
 use crate::config::{self, EnvKind};
 use crate::env::{self, Action};
-use crate::model::{Latents, WorldModel};
+use crate::model::WorldModel;
 use crate::objects::draw;
-use crate::train::{Perception, checkpoint, single_observation};
+use crate::train::{Actor, Perception, checkpoint, single_observation};
 use crate::video::GifWriter;
 use anyhow::Context;
-use burn::tensor::{Int, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::collections::VecDeque;
 use std::process::ExitCode;
 
 static SCORES: &str = include_str!("../../data/atari100k_scores.csv");
@@ -63,6 +61,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         .transpose()?;
     let names = cfg.objects.names.clone();
     let wcfg = wm.config().clone();
+    let mut actor = Actor::new(cfg.train.env_context);
 
     println!(
         "evaluating {} over {episodes} episodes ({})",
@@ -73,7 +72,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     for ep in 0..episodes {
         let mut frame = env.reset(Some(seed.wrapping_add(u64::from(ep))))?.frame;
         perception.reset();
-        let mut history: VecDeque<(Latents, i64)> = VecDeque::new();
+        actor.clear();
         let (mut ret, mut len) = (0f64, 0u64);
         loop {
             let p = perception.perceive(&frame)?;
@@ -86,30 +85,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
                 };
                 g.push(&shown).context("cannot write the video")?;
             }
-            let post = wm.encode(&single_observation(&p, &wcfg, &device)).samples;
-            let action = if history.is_empty() {
-                0
+            let obs = single_observation(&p, &wcfg, &device);
+            let (action, latents) = if actor.is_empty() {
+                // Every episode starts with NOOP, as in training.
+                (0, wm.encode(&obs).samples)
             } else {
-                let hist: Vec<Latents> = history.iter().map(|(l, _)| l.clone()).collect();
-                let acts: Vec<i64> = history.iter().map(|(_, a)| *a).collect();
-                let n = acts.len();
-                let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
-                let hidden = wm.observe(&Latents::cat_time(hist), actions, &mut wm.empty_cache());
-                let [_, t, s, d] = hidden.dims();
-                let last = hidden.slice([0..1, t - 1..t, 0..s, 0..d]);
-                let f = wm.features(&post, last).reshape([1, wcfg.feature_dim()]);
-                let logits = agent
-                    .policy_logits(f)
-                    .into_data()
-                    .convert::<f32>()
-                    .try_to_vec::<f32>()
-                    .expect("f32 logits");
-                agent.config.policy.sample_host(&logits, greedy, &mut rng) as i64
+                actor.act(&wm, &agent, obs, &mut rng, greedy)
             };
-            history.push_back((post, action));
-            while history.len() > cfg.train.env_context {
-                history.pop_front();
-            }
+            actor.record(latents, action as i64);
             let step = env.step(&Action::Discrete(action as usize))?;
             ret += f64::from(step.reward);
             len += 1;

@@ -166,16 +166,41 @@ pub struct TrainSummary {
     pub interrupted: bool,
 }
 
-/// The actor acting in the real environment: a short history of posterior latents and actions
+/// The agent acting in the real environment: a short history of posterior latents and actions
 /// gives the hidden state, the current observation's posterior the latent (the same feature
-/// layout imagination uses).
-struct Actor {
+/// layout imagination uses). The reference re-encodes its whole context every step; this keeps
+/// each step's latents, so a step encodes one frame.
+pub struct Actor {
     history: VecDeque<(Latents, i64)>,
     context: usize,
 }
 
 impl Actor {
-    fn act(
+    /// An actor that remembers the last `context` steps.
+    pub fn new(context: usize) -> Self {
+        Self {
+            history: VecDeque::new(),
+            context,
+        }
+    }
+
+    /// Forgets the history (at every episode start).
+    pub fn clear(&mut self) {
+        self.history.clear();
+    }
+
+    /// Whether there is no history yet (an episode's first step).
+    pub fn is_empty(&self) -> bool {
+        self.history.is_empty()
+    }
+
+    /// Samples an action (the mode with `greedy`) for observation `obs` given the history;
+    /// returns it with the observation's latents, which [`record`](Self::record) takes.
+    ///
+    /// # Panics
+    /// With an empty history: the first step of an episode has no hidden state, and the
+    /// protocol takes NOOP there.
+    pub fn act(
         &mut self,
         wm: &WorldModel,
         agent: &Agent,
@@ -215,7 +240,8 @@ impl Actor {
         (action, latents)
     }
 
-    fn record(&mut self, latents: Latents, action: i64) {
+    /// Appends a step to the history.
+    pub fn record(&mut self, latents: Latents, action: i64) {
         self.history.push_back((latents, action));
         while self.history.len() > self.context {
             self.history.pop_front();
@@ -400,10 +426,7 @@ pub fn train(
     // Seed the episode by the step count so a resumed run does not replay its first episode.
     let mut frame = env.reset(Some(t.seed.wrapping_add(meta.env_steps)))?.frame;
     perception.reset();
-    let mut actor = Actor {
-        history: VecDeque::new(),
-        context: t.env_context,
-    };
+    let mut actor = Actor::new(t.env_context);
     let (mut ep_return, mut ep_len, mut first) = (0f64, 0u64, true);
     let mut recent: VecDeque<f64> = VecDeque::new();
     let bar = opts.progress_bar.then(|| {
@@ -431,24 +454,18 @@ pub fn train(
         let t0 = Instant::now();
         let perceived = perception.perceive(&frame)?;
         let warm = replay.len() as u64 >= t.warmup_steps.max(t.batch_length as u64);
+        let wm_v = wm.valid();
+        let obs = single_observation(&perceived, &wm_cfg, &opts.device);
         let (action, latents) = if first {
             // Every episode starts with NOOP (action 0 of the minimal set).
-            (0, None)
+            (0, wm_v.encode(&obs).samples)
         } else if !warm || rng.random::<f64>() < t.epsilon {
-            (rng.random_range(0..num_actions) as u64, None)
+            (
+                rng.random_range(0..num_actions) as u64,
+                wm_v.encode(&obs).samples,
+            )
         } else {
-            let wm_v = wm.valid();
-            let obs = single_observation(&perceived, &wm_cfg, &opts.device);
-            let (a, l) = actor.act(&wm_v, &agent, obs, &mut rng, false);
-            (a, Some(l))
-        };
-        let latents = match latents {
-            Some(l) => l,
-            None => {
-                let wm_v = wm.valid();
-                wm_v.encode(&single_observation(&perceived, &wm_cfg, &opts.device))
-                    .samples
-            }
+            actor.act(&wm_v, &agent, obs, &mut rng, false)
         };
         actor.record(latents, action as i64);
         let step = env.step(&Action::Discrete(action as usize))?;
@@ -490,7 +507,7 @@ pub fn train(
             ));
             frame = env.reset(None)?.frame;
             perception.reset();
-            actor.history.clear();
+            actor.clear();
             (ep_return, ep_len, first) = (0.0, 0, true);
         }
 
