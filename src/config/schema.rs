@@ -129,7 +129,8 @@ pub struct ObjectsSection {
     pub extractor: ExtractorKind,
     /// Object names in id order; K = `names.len()` (`num_objects` in `atari100k.csv`).
     pub names: Vec<String>,
-    /// Annotation set directory (frames/, masks/, objects.toml), relative to the working directory.
+    /// Annotation set directory (frames/, masks/, objects.toml); a relative path is looked up in
+    /// the working directory, then in the source tree octorm was built from.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub annotations: Option<PathBuf>,
 }
