@@ -47,6 +47,7 @@ fn options() -> Result<BenchOptions, String> {
         reps: env_usize("OCTORM_BENCH_REPS", 3)?,
         warmup: env_usize("OCTORM_BENCH_WARMUP", 1)?,
         parts,
+        ..BenchOptions::default()
     })
 }
 

@@ -28,6 +28,9 @@ pub enum Command {
     Train(TrainArgs),
     /// Score a trained agent over full episodes; writes eval.json and optionally a GIF.
     Eval(EvalArgs),
+    /// Time parts of the system (the paper's runtime table).
+    #[command(subcommand)]
+    Bench(BenchCommand),
     /// Make an annotation set: collect frames, propose masks from colour rules, write overlays
     /// to check; hand-edited masks are kept on re-runs.
     Annotate(AnnotateArgs),
@@ -157,6 +160,31 @@ pub struct EvalArgs {
     pub device: DeviceChoice,
 }
 
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// A world-model gradient step and a 512 x 16 imagination (context 4), in ms per part.
+    WorldModel(WorldModelBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct WorldModelBenchArgs {
+    /// Cases: small, paper-both-k2, paper-both-k3, paper-visual, paper-objects-k2, or all.
+    #[arg(default_value = "small")]
+    pub cases: Vec<String>,
+    /// Timed repetitions per part (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Untimed repetitions first.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Which parts: all, train or imagine.
+    #[arg(long, default_value = "all", value_parser = ["all", "train", "imagine"])]
+    pub parts: String,
+    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
 #[derive(Debug, Args)]
 pub struct DevicesArgs {
     /// Device to check: auto, flex, cuda, cuda:N or wgpu.
@@ -193,6 +221,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Devices(args) => commands::devices::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Bench(BenchCommand::WorldModel(args)) => commands::bench::world_model(args),
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Extract(args) => commands::extract::run(args),
     }

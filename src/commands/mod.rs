@@ -1,6 +1,7 @@
 //! One module per subcommand, each a function from parsed arguments to a result.
 
 pub mod annotate;
+pub mod bench;
 pub mod devices;
 pub mod env;
 pub mod eval;

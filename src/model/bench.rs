@@ -93,6 +93,8 @@ pub struct BenchOptions {
     pub warmup: usize,
     /// Which parts to time.
     pub parts: BenchParts,
+    /// Where to run (without autodiff; the gradient step adds it).
+    pub device: Device,
 }
 
 /// Which halves of the benchmark to run.
@@ -113,6 +115,7 @@ impl Default for BenchOptions {
             reps: 3,
             warmup: 1,
             parts: BenchParts::All,
+            device: Device::flex(),
         }
     }
 }
@@ -177,7 +180,7 @@ fn random_batch(case: &BenchCase, device: &Device) -> WorldModelBatch {
 
 /// Times one case.
 pub fn run_case(case: &BenchCase, opts: &BenchOptions) -> BenchResult {
-    let device = Device::flex();
+    let device = opts.device.clone();
     device.seed(0);
     let train_device = device.clone().autodiff();
     let reps = opts.reps.max(1);
