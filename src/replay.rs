@@ -303,10 +303,7 @@ impl ReplayBuffer {
             for t in 0..len {
                 let i = self.phys(start + t);
                 let frame = &self.frames[i * 3 * s * s..(i + 1) * 3 * s * s];
-                for ch in 0..3 {
-                    b.frames
-                        .extend(frame[ch..].iter().step_by(3).map(|&v| f32::from(v) / 255.0));
-                }
+                push_chw(frame, &mut b.frames);
                 match &self.features {
                     Features::F16(v) => b
                         .objects
@@ -325,6 +322,14 @@ impl ReplayBuffer {
             }
         }
         b
+    }
+}
+
+/// Appends an RGB frame stored HWC as u8 to `out` as CHW floats in [0, 1], the layout the
+/// visual encoder takes.
+pub fn push_chw(hwc: &[u8], out: &mut Vec<f32>) {
+    for ch in 0..3 {
+        out.extend(hwc[ch..].iter().step_by(3).map(|&v| f32::from(v) / 255.0));
     }
 }
 

@@ -73,6 +73,19 @@ fn metrics(run: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// `octorm eval` of one episode on flex.
+fn eval_one(path: &Path) -> Run {
+    octorm(&[
+        "eval",
+        "--checkpoint",
+        path.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--device",
+        "flex",
+    ])
+}
+
 fn ok(run: &Run) {
     assert_eq!(
         run.code, 0,
@@ -188,15 +201,7 @@ fn nan_loss_stops_with_a_message() {
     );
     assert!(!run.stderr.contains("panicked"), "{}", run.stderr);
     // The checkpoint it names is still the latest, and loads.
-    let run = octorm(&[
-        "eval",
-        "--checkpoint",
-        run_dir.to_str().unwrap(),
-        "--episodes",
-        "1",
-        "--device",
-        "flex",
-    ]);
+    let run = eval_one(&run_dir);
     ok(&run);
     assert!(run.stdout.contains("step-000000150"), "{}", run.stdout);
 }
@@ -238,15 +243,7 @@ fn sigkill_during_a_checkpoint_keeps_the_previous_one() {
             .trim(),
         "step-000000150"
     );
-    let run = octorm(&[
-        "eval",
-        "--checkpoint",
-        run_dir.to_str().unwrap(),
-        "--episodes",
-        "1",
-        "--device",
-        "flex",
-    ]);
+    let run = eval_one(&run_dir);
     ok(&run);
     // And training resumes from it.
     let run = octorm(&[
@@ -274,22 +271,11 @@ fn broken_checkpoints_are_clear_errors() {
     )));
     let ckpt = run_dir.join("checkpoints/step-000000150");
 
-    let eval = |p: &Path| {
-        octorm(&[
-            "eval",
-            "--checkpoint",
-            p.to_str().unwrap(),
-            "--episodes",
-            "1",
-            "--device",
-            "flex",
-        ])
-    };
     // Truncated weights.
     let w = ckpt.join("world_model.safetensors");
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 3]).unwrap();
-    let run = eval(&ckpt);
+    let run = eval_one(&ckpt);
     assert_eq!(run.code, 1, "{}", run.stderr);
     assert!(
         run.stderr.contains("world_model.safetensors"),
@@ -303,7 +289,7 @@ fn broken_checkpoints_are_clear_errors() {
     let meta = ckpt.join("meta.json");
     let good = std::fs::read(&meta).unwrap();
     std::fs::write(&meta, br#"{"format": "something-else"}"#).unwrap();
-    let run = eval(&ckpt);
+    let run = eval_one(&ckpt);
     assert!(
         run.stderr.contains("is not an octorm checkpoint"),
         "{}",
@@ -311,10 +297,10 @@ fn broken_checkpoints_are_clear_errors() {
     );
     // A truncated one.
     std::fs::write(&meta, &good[..good.len() / 2]).unwrap();
-    let run = eval(&ckpt);
+    let run = eval_one(&ckpt);
     assert!(run.stderr.contains("may be truncated"), "{}", run.stderr);
     // Nothing there at all.
-    let run = eval(&dir.path().join("nothing"));
+    let run = eval_one(&dir.path().join("nothing"));
     assert!(run.stderr.contains("no checkpoint at"), "{}", run.stderr);
 }
 

@@ -8,7 +8,7 @@ pub mod settings;
 
 use crate::agent::policy::PolicyKind;
 use crate::agent::{Agent, AgentConfig, Trajectories};
-use crate::config::{Config, EnvKind};
+use crate::config::Config;
 use crate::env::{self, Action, ActionSpace, AreaResize, Env, Frame};
 use crate::model::{
     Latents, Observation, WorldModel, WorldModelBatch, WorldModelConfig, WorldModelOptimizer,
@@ -35,7 +35,6 @@ pub struct Perception {
     small: Frame,
     extractor: Option<Box<dyn ObjectExtractor>>,
     last: Option<objects::ObjectFrame>,
-    pub num_objects: usize,
     pub obj_dim: usize,
 }
 
@@ -60,15 +59,12 @@ impl Perception {
         } else {
             None
         };
-        let (num_objects, obj_dim) = extractor
-            .as_ref()
-            .map_or((0, 0), |e| (e.names().len(), e.feature_dim()));
+        let obj_dim = extractor.as_ref().map_or(0, |e| e.feature_dim());
         Ok(Self {
             resize: AreaResize::new(env.frame_size(), (side, side)),
             small: Frame::new(side, side),
             extractor,
             last: None,
-            num_objects,
             obj_dim,
         })
     }
@@ -253,14 +249,7 @@ impl Actor {
 pub fn single_observation(p: &Perceived, cfg: &WorldModelConfig, device: &Device) -> Observation {
     let s = cfg.image_size;
     let mut chw = Vec::with_capacity(3 * s * s);
-    for ch in 0..3 {
-        chw.extend(
-            p.frame[ch..]
-                .iter()
-                .step_by(3)
-                .map(|&v| f32::from(v) / 255.0),
-        );
-    }
+    crate::replay::push_chw(&p.frame, &mut chw);
     Observation {
         objects: cfg.modules.has_objects().then(|| {
             Tensor::from_data(
@@ -677,9 +666,4 @@ fn resume_run_dir(given: &Path, ckpt: &Path) -> PathBuf {
     ckpt.parent()
         .and_then(Path::parent)
         .map_or_else(|| given.to_path_buf(), Path::to_path_buf)
-}
-
-/// Whether the environment kind reports Atari scores (for the human-normalised score).
-pub fn is_atari(c: &Config) -> bool {
-    c.env.kind == EnvKind::Atari
 }
