@@ -157,6 +157,39 @@ mod tests {
     }
 
     #[test]
+    fn samples_follow_each_rows_probabilities() {
+        let device = Device::flex();
+        device.seed(11);
+        // Row i puts all its mass on class i % 4, except the last row, which is uniform.
+        let rows = 9;
+        let mut p = vec![0f32; rows * 4];
+        for i in 0..rows - 1 {
+            p[i * 4 + i % 4] = 1.0;
+        }
+        p[(rows - 1) * 4..].fill(0.25);
+        let probs = Tensor::<2>::from_data(burn::tensor::TensorData::new(p, [rows, 4]), &device);
+        let mut uniform_hits = [0usize; 4];
+        for _ in 0..400 {
+            let s = sample_one_hot(probs.clone())
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            for i in 0..rows - 1 {
+                assert_eq!(
+                    s[i * 4 + i % 4],
+                    1.0,
+                    "row {i} drew a class of zero probability"
+                );
+            }
+            let last = &s[(rows - 1) * 4..];
+            uniform_hits[last.iter().position(|&v| v == 1.0).unwrap()] += 1;
+        }
+        for h in uniform_hits {
+            assert!((60..140).contains(&h), "uniform row: {uniform_hits:?}");
+        }
+    }
+
+    #[test]
     fn mode_picks_the_largest_class() {
         let device = Device::flex();
         let logits = Tensor::<2>::from_floats([[0.0, 3.0, 1.0], [5.0, 0.0, 1.0]], &device);

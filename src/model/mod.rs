@@ -40,7 +40,9 @@ pub mod world_model;
 
 pub use config::{LossWeights, ModuleSelection, WorldModelConfig};
 pub use error::ModelError;
-pub use optim::{WorldModelOptimizer, WorldModelStats, clip_grad_norm, global_grad_norm};
+pub use optim::{
+    RewardProbe, WorldModelOptimizer, WorldModelStats, clip_grad_norm, global_grad_norm,
+};
 pub use transformer::KvCache;
 pub use world_model::{
     ImaginationState, ImaginedStep, Latents, Observation, Posterior, Priors, WorldModel,

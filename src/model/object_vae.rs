@@ -133,4 +133,49 @@ mod tests {
         let z = straight_through_sample(post).reshape([2, 3, 5, 12]);
         assert_eq!(vae.decode(z).dims(), [2, 3, 5, 10]);
     }
+
+    /// The VAE alone (no KL) must carry where an object is: features whose only varying values
+    /// are a position among constant appearance values, as the built-in extractor emits.
+    #[test]
+    fn reconstructs_a_position_among_constant_values() {
+        use crate::model::optim::ClippedAdam;
+        let device = Device::flex().autodiff();
+        device.seed(5);
+        let cfg = ObjectVaeConfig {
+            obj_dim: 20,
+            hidden: 64,
+            embed: 32,
+            ffn_hidden: 64,
+            categoricals: 8,
+            classes: 8,
+            unimix: 0.01,
+            dropout: 0.0,
+        };
+        let mut vae = cfg.init(&device);
+        let mut optim = ClippedAdam::new(1e-3, 1e-5, 0.9, 0.999, 1000.0);
+        let batch = |device: &Device| {
+            let pos = Tensor::<4>::random([64, 1, 1, 2], Distribution::Uniform(0.0, 1.0), device);
+            let rest = Tensor::<4>::ones([64, 1, 1, 18], device);
+            Tensor::cat(vec![pos, rest], 3)
+        };
+        let mut err = f32::NAN;
+        // Straight-through samples need the posterior to sharpen before the decoder can use
+        // them: about 1,000 steps at lr 1e-3 (at the paper's 1e-4, ten times as many).
+        for _ in 0..1500 {
+            let x = batch(&device);
+            let z = straight_through_sample(vae.encode(x.clone())).reshape([64, 1, 1, 64]);
+            let rec = vae.decode(z);
+            let diff = rec - x;
+            err = diff
+                .clone()
+                .slice([0..64, 0..1, 0..1, 0..2])
+                .abs()
+                .mean()
+                .into_scalar::<f32>();
+            let loss = diff.square().sum_dim(3).mean().reshape([1]);
+            vae = optim.apply(vae, loss).0;
+        }
+        // Predicting the mean position gives 0.25.
+        assert!(err < 0.1, "position error {err}");
+    }
 }

@@ -80,6 +80,80 @@ pub struct WorldModelStats {
     pub losses: Vec<(&'static str, f32)>,
     /// Global gradient norm before clipping.
     pub grad_norm: f32,
+    /// How well the reward head separates the batch's reward events (see [`RewardProbe`]);
+    /// `None` when the batch holds no step with a non-zero reward.
+    pub reward_probe: Option<RewardProbe>,
+}
+
+/// The reward head read on the steps of a training batch where the real reward is non-zero.
+/// A head that only learned the average reward of an event scores a sign accuracy near the
+/// share of the commoner sign and an error near the rewards' spread; the actor learns nothing
+/// from it. This is the first thing to look at when a policy does not improve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RewardProbe {
+    /// Steps with a non-zero reward in the batch.
+    pub events: usize,
+    /// Mean `|predicted - real|` over those steps.
+    pub event_error: f32,
+    /// Share of those steps where the prediction has the real reward's sign.
+    pub sign_accuracy: f32,
+    /// Mean `|predicted|` over the zero-reward steps (false alarms).
+    pub quiet_magnitude: f32,
+}
+
+impl RewardProbe {
+    /// From predicted and real rewards of the same steps; `None` without a non-zero reward.
+    pub fn measure(predicted: &[f32], real: &[f32]) -> Option<Self> {
+        assert_eq!(predicted.len(), real.len(), "one prediction per step");
+        let (mut events, mut err, mut right, mut quiet, mut quiet_n) =
+            (0usize, 0f32, 0usize, 0f32, 0usize);
+        for (&p, &r) in predicted.iter().zip(real) {
+            if r != 0.0 {
+                events += 1;
+                err += (p - r).abs();
+                right += usize::from(p.signum() == r.signum() && p != 0.0);
+            } else {
+                quiet += p.abs();
+                quiet_n += 1;
+            }
+        }
+        (events > 0).then(|| Self {
+            events,
+            event_error: err / events as f32,
+            sign_accuracy: right as f32 / events as f32,
+            quiet_magnitude: if quiet_n > 0 {
+                quiet / quiet_n as f32
+            } else {
+                0.0
+            },
+        })
+    }
+
+    /// Pools probes of several batches, weighting each by its events.
+    pub fn pool(probes: &[RewardProbe]) -> Option<Self> {
+        let events: usize = probes.iter().map(|p| p.events).sum();
+        (events > 0).then(|| {
+            let w = |f: fn(&RewardProbe) -> f32| {
+                probes.iter().map(|p| f(p) * p.events as f32).sum::<f32>() / events as f32
+            };
+            Self {
+                events,
+                event_error: w(|p| p.event_error),
+                sign_accuracy: w(|p| p.sign_accuracy),
+                quiet_magnitude: w(|p| p.quiet_magnitude),
+            }
+        })
+    }
+
+    /// Metric names and values as logged.
+    pub fn to_scalars(&self) -> Vec<(&'static str, f32)> {
+        vec![
+            ("world_model/reward_events", self.events as f32),
+            ("world_model/reward_event_error", self.event_error),
+            ("world_model/reward_event_sign_accuracy", self.sign_accuracy),
+            ("world_model/reward_quiet_magnitude", self.quiet_magnitude),
+        ]
+    }
 }
 
 impl WorldModelStats {
@@ -139,17 +213,45 @@ impl WorldModelOptimizer {
         model: WorldModel,
         batch: &WorldModelBatch,
     ) -> (WorldModel, WorldModelStats) {
-        let losses = model.loss(batch);
+        let output = model.forward(batch);
+        let losses = model.losses(batch, &output);
         let scalars = losses.to_scalars();
+        let reward_probe = reward_probe(&model, &output.reward_logits, batch);
         let (model, grad_norm) = self.apply(model, losses.total);
         (
             model,
             WorldModelStats {
                 losses: scalars,
                 grad_norm,
+                reward_probe,
             },
         )
     }
+}
+
+fn reward_probe(
+    model: &WorldModel,
+    reward_logits: &Tensor<3>,
+    batch: &WorldModelBatch,
+) -> Option<RewardProbe> {
+    let [b, t, bins] = reward_logits.dims();
+    let host = |x: Tensor<1>| {
+        x.into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .expect("f32 rewards")
+    };
+    let real = host(batch.rewards.clone().detach().reshape([b * t]));
+    if real.iter().all(|&r| r == 0.0) {
+        return None;
+    }
+    let predicted = host(
+        model
+            .config()
+            .two_hot()
+            .decode(reward_logits.clone().detach().reshape([b * t, bins])),
+    );
+    RewardProbe::measure(&predicted, &real)
 }
 
 /// Adam with global-norm gradient clipping, for any module (the actor-critic's update uses
@@ -201,6 +303,25 @@ mod tests {
     use crate::model::world_model::tests::tiny_config;
     use burn::nn::{Linear, LinearConfig};
     use burn::tensor::{Device, Int, TensorData};
+
+    #[test]
+    fn reward_probe_separates_a_conditional_head_from_an_average_one() {
+        let real = [0.0, 1.0, 0.0, -1.0, -1.0, 0.0];
+        // A head that predicts each event's sign.
+        let good = RewardProbe::measure(&[0.1, 0.8, 0.0, -0.9, -0.7, -0.1], &real).unwrap();
+        assert_eq!(good.events, 3);
+        assert!((good.event_error - (0.2 + 0.1 + 0.3) / 3.0).abs() < 1e-6);
+        assert_eq!(good.sign_accuracy, 1.0);
+        assert!((good.quiet_magnitude - 0.2 / 3.0).abs() < 1e-6);
+        // A head that predicts the average event reward (-1/3) everywhere it sees an event.
+        let avg = RewardProbe::measure(&[0.0, -0.33, 0.0, -0.33, -0.33, 0.0], &real).unwrap();
+        assert!((avg.sign_accuracy - 2.0 / 3.0).abs() < 1e-6);
+        assert!(avg.event_error > 0.6);
+        assert_eq!(RewardProbe::measure(&[0.5, 0.5], &[0.0, 0.0]), None);
+        let pooled = RewardProbe::pool(&[good, avg]).unwrap();
+        assert_eq!(pooled.events, 6);
+        assert!((pooled.sign_accuracy - 5.0 / 6.0).abs() < 1e-6);
+    }
 
     #[derive(Module, Debug)]
     struct Two {

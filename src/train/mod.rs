@@ -11,7 +11,8 @@ use crate::agent::{Agent, AgentConfig, Trajectories};
 use crate::config::Config;
 use crate::env::{self, Action, ActionSpace, AreaResize, Env, Frame};
 use crate::model::{
-    Latents, Observation, WorldModel, WorldModelBatch, WorldModelConfig, WorldModelOptimizer,
+    Latents, Observation, RewardProbe, WorldModel, WorldModelBatch, WorldModelConfig,
+    WorldModelOptimizer,
 };
 use crate::objects::{self, ObjectExtractor};
 use crate::replay::{Batch, ReplayBuffer, Transition};
@@ -432,6 +433,10 @@ pub fn train(
     let started = Instant::now();
     let start_steps = meta.env_steps;
     let (mut act_time, mut train_time) = (0f64, 0f64);
+    // Seconds in the three parts of the train steps since the last log line.
+    let mut part_time = [0f64; 3];
+    let mut part_steps = 0u64;
+    let mut probes: Vec<RewardProbe> = Vec::new();
     let mut interrupted = false;
 
     while meta.env_steps < t.total_steps {
@@ -514,6 +519,8 @@ pub fn train(
             }
             let (w, stats) = wm_optim.step(wm, &model_batch);
             wm = w;
+            let t_wm = t1.elapsed().as_secs_f64();
+            probes.extend(stats.reward_probe);
             if let Some(name) = finite(&stats.losses) {
                 bail!(non_finite(name, meta.env_steps, &last_ckpt));
             }
@@ -532,12 +539,18 @@ pub fn train(
                 rewards: traj.rewards.autodiff(),
                 continues: traj.continues.autodiff(),
             };
+            let t_imagine = t1.elapsed().as_secs_f64();
             let ac = agent.update(&traj);
             if let Some(name) = finite(&ac.values) {
                 bail!(non_finite(name, meta.env_steps, &last_ckpt));
             }
             meta.train_steps += 1;
-            train_time += t1.elapsed().as_secs_f64();
+            let t_all = t1.elapsed().as_secs_f64();
+            train_time += t_all;
+            part_time[0] += t_wm;
+            part_time[1] += t_imagine - t_wm;
+            part_time[2] += t_all - t_imagine;
+            part_steps += 1;
             if meta.train_steps % config.logging.log_every.max(1) == 0 || meta.train_steps == 1 {
                 let mut values: Vec<(&str, f64)> = stats
                     .losses
@@ -545,6 +558,12 @@ pub fn train(
                     .map(|(n, v)| (*n, f64::from(*v)))
                     .collect();
                 values.push(("world_model/grad_norm", f64::from(stats.grad_norm)));
+                // Pooled over the train steps since the last log line: one batch holds few
+                // reward events.
+                if let Some(p) = RewardProbe::pool(&probes) {
+                    values.extend(p.to_scalars().iter().map(|(n, v)| (*n, f64::from(*v))));
+                }
+                probes.clear();
                 values.extend(ac.values.iter().map(|(n, v)| (*n, f64::from(*v))));
                 let elapsed = started.elapsed().as_secs_f64().max(1e-9);
                 values.push((
@@ -556,6 +575,17 @@ pub fn train(
                     "train/seconds_per_train_step",
                     train_time / meta.train_steps as f64,
                 ));
+                for (name, secs) in [
+                    "train/seconds_world_model",
+                    "train/seconds_imagination",
+                    "train/seconds_actor_critic",
+                ]
+                .into_iter()
+                .zip(part_time)
+                {
+                    values.push((name, secs / part_steps as f64));
+                }
+                (part_time, part_steps) = ([0.0; 3], 0);
                 values.push((
                     "env/seconds_per_env_step",
                     act_time / (meta.env_steps - start_steps).max(1) as f64,
