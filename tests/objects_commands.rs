@@ -117,7 +117,7 @@ fn extract_reports_coverage_and_writes_a_gif() {
     assert_eq!(run.code, 0, "stderr: {}", run.stderr);
     let s = &run.stdout;
     assert!(s.contains("extractor: builtin: 3 objects"), "{s}");
-    assert!(s.contains("feature dim 56"), "{s}");
+    assert!(s.contains("feature dim 72"), "{s}");
     let player: f64 = line_value(s, "  player: ")
         .and_then(|v| v.split('%').next())
         .and_then(|v| v.parse().ok())

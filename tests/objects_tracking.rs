@@ -215,7 +215,7 @@ fn reset_forgets_the_previous_episode_and_runs_are_deterministic() {
     let mut a = BuiltinExtractor::new(&set, &BuiltinConfig::default()).unwrap();
     let mut b = BuiltinExtractor::new(&set, &BuiltinConfig::default()).unwrap();
     let mut fresh = BuiltinExtractor::new(&set, &BuiltinConfig::default()).unwrap();
-    assert_eq!(a.feature_dim(), 8 + 3 * 4 * 4);
+    assert_eq!(a.feature_dim(), 8 + 3 * 4 * 4 + 2 * 8);
 
     // Same frames, same features, bit for bit.
     let run = |ex: &mut BuiltinExtractor, fs: &[(Frame, bool)]| -> Vec<Vec<f32>> {

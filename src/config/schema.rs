@@ -102,8 +102,9 @@ impl Default for CatchSection {
             ball_size: 4,
             paddle_width: 20,
             paddle_height: 4,
-            paddle_speed: 6,
-            fall_speed: 4,
+            paddle_speed: 8,
+            // 15 steps a ball: a landing falls inside most 16-step imaginations.
+            fall_speed: 8,
             max_drift: 2,
             balls: 10,
             background: true,

@@ -225,8 +225,8 @@ impl Env for CatchEnv {
 mod tests {
     use super::*;
 
-    fn play(env: &mut CatchEnv, policy: impl Fn(&CatchEnv) -> usize) -> (f32, usize) {
-        env.reset(Some(1)).unwrap();
+    fn play(env: &mut CatchEnv, seed: u64, policy: impl Fn(&CatchEnv) -> usize) -> (f32, usize) {
+        env.reset(Some(seed)).unwrap();
         let (mut ret, mut steps) = (0.0, 0);
         loop {
             let s = env.step(&Action::Discrete(policy(env))).unwrap();
@@ -241,7 +241,7 @@ mod tests {
     #[test]
     fn tracking_the_ball_wins_and_standing_still_loses() {
         let mut env = CatchEnv::new(&CatchSection::default());
-        let (ret, steps) = play(&mut env, |e| {
+        let (ret, steps) = play(&mut env, 1, |e| {
             let centre = e.paddle_x + e.cfg.paddle_width as i32 / 2;
             let ball = e.ball.0 + e.cfg.ball_size as i32 / 2;
             if ball < centre - 2 {
@@ -253,9 +253,18 @@ mod tests {
             }
         });
         assert_eq!(ret, 10.0);
-        assert!(steps >= 10 * 28, "{steps}");
-        let (ret, _) = play(&mut env, |_| 0);
-        assert!(ret < 0.0, "a still paddle should miss most balls: {ret}");
+        let c = &env.cfg;
+        let per_ball = (env.paddle_y() - c.ball_size as i32) / c.fall_speed as i32;
+        assert!(steps >= 10 * per_ball as usize, "{steps}");
+        // A still paddle under the centre catches about a fifth of the balls.
+        let still: f32 = (0..20)
+            .map(|seed| play(&mut env, seed, |_| 0).0)
+            .sum::<f32>()
+            / 20.0;
+        assert!(
+            still < -3.0,
+            "a still paddle should miss most balls: mean {still}"
+        );
     }
 
     #[test]

@@ -22,10 +22,12 @@
 //! twin's, a lost one re-appears where it was last seen, and ties go to the lower id and the
 //! earlier candidate in reading order. No candidate: the object is absent and its vector zero.
 //!
-//! **Feature** per object (`feature_dim = 8 + 3 * crop_side²`): presence (1), centre x / W,
+//! **Feature** per object (`feature_dim = 8 + 3 * crop_side² + 2 * place_bins`): presence (1), centre x / W,
 //! centre y / H, box width / W, box height / H, fill (area / box area), velocity x and y in
 //! pixels per step / 16 (0 on the first frame it is seen or re-acquired), then the object's pixels averaged
-//! over a `crop_side x crop_side` grid on its box, RGB in [0, 1] (cells without object pixels 0).
+//! over a `crop_side x crop_side` grid on its box, RGB in [0, 1] minus the object's main palette
+//! colour (cells without object pixels 0),
+//! then a place code of the centre: `place_bins` anchors for x, then for y (see [`place_code`]).
 
 use super::annotation::AnnotationSet;
 use super::segment::{Component, Run, Segmenter};
@@ -51,6 +53,8 @@ pub struct BuiltinConfig {
     /// the object is re-acquired like a lost one, which stops a twin that vanished from
     /// stealing a neighbour's candidate across the screen.
     pub max_jump: f32,
+    /// Anchors of the place code of each centre coordinate (0: no place code).
+    pub place_bins: usize,
 }
 
 impl Default for BuiltinConfig {
@@ -62,6 +66,7 @@ impl Default for BuiltinConfig {
             gap: 1,
             size_slack: 0.5,
             max_jump: 32.0,
+            place_bins: 8,
         }
     }
 }
@@ -373,14 +378,47 @@ impl BuiltinExtractor {
                 counts[cell] += 1;
             }
         }
+        // Relative to the object's main colour: a rigid one-colour sprite gives zeros, so the
+        // features vary where the object does (position) instead of carrying a large constant
+        // block, which kept the object VAE from encoding positions (README, "Objects").
+        let main = self.models[k].palette.first().copied().unwrap_or([0; 3]);
         for (cell, &n) in counts.iter().enumerate() {
             if n > 0 {
                 for ch in 0..3 {
-                    grid[cell * 3 + ch] /= n as f32 * 255.0;
+                    grid[cell * 3 + ch] =
+                        grid[cell * 3 + ch] / (n as f32 * 255.0) - f32::from(main[ch]) / 255.0;
                 }
             }
         }
+        let p = self.config.place_bins;
+        let place = &mut out[8 + 3 * s * s..];
+        place_code(cx / w, &mut place[..p]);
+        place_code(cy / h, &mut place[p..2 * p]);
     }
+}
+
+/// Spreads `v` in [0, 1] over `out.len()` evenly spaced anchors by linear interpolation: one
+/// or two neighbouring entries are non-zero and they sum to one. The scalar centre moves a
+/// few hundredths when an object moves a few pixels, which a layer-normalised encoder barely
+/// sees among the larger appearance values; the place code changes by up to 2 x that move in
+/// units of the anchor spacing, so object latents learn where things are sooner (fitted to a
+/// catch replay, the object VAE had not begun to reconstruct scalar centres after 1,500
+/// updates without it; with it, it had; README, "Objects").
+fn place_code(v: f32, out: &mut [f32]) {
+    let n = out.len();
+    if n == 0 {
+        return;
+    }
+    out.fill(0.0);
+    if n == 1 {
+        out[0] = 1.0;
+        return;
+    }
+    let x = v.clamp(0.0, 1.0) * (n - 1) as f32;
+    let i = (x.floor() as usize).min(n - 2);
+    let f = x - i as f32;
+    out[i] = 1.0 - f;
+    out[i + 1] = f;
 }
 
 fn color_key(c: [u8; 3]) -> usize {
@@ -473,7 +511,7 @@ impl ObjectExtractor for BuiltinExtractor {
     }
 
     fn feature_dim(&self) -> usize {
-        8 + 3 * self.config.crop_side * self.config.crop_side
+        8 + 3 * self.config.crop_side * self.config.crop_side + 2 * self.config.place_bins
     }
 
     fn reset(&mut self) {
@@ -650,6 +688,27 @@ mod tests {
 
     fn x_of(out: &ObjectFrame, k: usize) -> Option<f32> {
         out.centroids[k].map(|c| c.0)
+    }
+
+    #[test]
+    fn place_code_interpolates_between_anchors() {
+        let mut out = [0f32; 5];
+        place_code(0.0, &mut out);
+        assert_eq!(out, [1.0, 0.0, 0.0, 0.0, 0.0]);
+        place_code(1.0, &mut out);
+        assert_eq!(out, [0.0, 0.0, 0.0, 0.0, 1.0]);
+        place_code(0.375, &mut out);
+        assert_eq!(out, [0.0, 0.5, 0.5, 0.0, 0.0]);
+        // The anchors' weighted mean gives the value back.
+        place_code(0.61, &mut out);
+        let back: f32 = out
+            .iter()
+            .enumerate()
+            .map(|(i, w)| i as f32 * w)
+            .sum::<f32>()
+            / 4.0;
+        assert!((back - 0.61).abs() < 1e-6, "{back}");
+        assert!((out.iter().sum::<f32>() - 1.0).abs() < 1e-6);
     }
 
     #[test]
