@@ -50,9 +50,28 @@ fn main() -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (b, t) = (config.train.batch_size, config.train.batch_length);
     let mut probes = Vec::new();
+    // OCTORM_PROBE_SYNTH_REWARD=1: every reward event is replaced by +1 when object 0 is in
+    // the left half of the frame and -1 otherwise, a reward that depends on one object only.
+    let synth = std::env::var("OCTORM_PROBE_SYNTH_REWARD").ok();
+    let d = wm_cfg.obj_dim;
+    let k = wm_cfg.num_objects;
 
     for step in 1..=steps {
-        let batch = replay.sample(b, t, &mut rng)?;
+        let mut batch = replay.sample(b, t, &mut rng)?;
+        if let Some(kind) = synth.as_deref() {
+            for (i, r) in batch.rewards.iter_mut().enumerate() {
+                if *r != 0.0 {
+                    let x = |o: usize| batch.objects[(i * k + o) * d + 1];
+                    let good = match kind {
+                        "ball" => x(0) < 0.5,
+                        "paddle" => x(1) < 0.5,
+                        // Relational: the ball over the paddle.
+                        _ => (x(0) - x(1)).abs() < 0.15,
+                    };
+                    *r = if good { 1.0 } else { -1.0 };
+                }
+            }
+        }
         let mb = to_model_batch(&batch, &wm_cfg, &device);
         let (w, stats) = optim.step(wm, &mb);
         wm = w;
