@@ -8,7 +8,9 @@
 //! alarms) and, per object, the mean absolute reconstruction error of the first 8 features
 //! (presence, centre x, centre y, width, height, fill, velocity x, velocity y). A centre error
 //! near 0.25 means positions are not encoded at all. `OCTORM_PROBE_KL_WEIGHT=W` sets both KL
-//! weights and `OCTORM_PROBE_FREE_BITS=B` the free bits.
+//! weights and `OCTORM_PROBE_FREE_BITS=B` the free bits; `OCTORM_PROBE_SYNTH_REWARD=ball|paddle|rel`
+//! replaces every reward event by a synthetic one (object 0 or object 1 in the left half, or the
+//! two within 0.15 of each other), to tell single-object from relational reward learning apart.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
