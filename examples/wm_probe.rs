@@ -52,8 +52,7 @@ fn main() -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (b, t) = (config.train.batch_size, config.train.batch_length);
     let mut probes = Vec::new();
-    // OCTORM_PROBE_SYNTH_REWARD=1: every reward event is replaced by +1 when object 0 is in
-    // the left half of the frame and -1 otherwise, a reward that depends on one object only.
+    // OCTORM_PROBE_SYNTH_REWARD (module doc): the kind of synthetic reward events, if any.
     let synth = std::env::var("OCTORM_PROBE_SYNTH_REWARD").ok();
     let d = wm_cfg.obj_dim;
     let k = wm_cfg.num_objects;
@@ -102,13 +101,10 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             if wm_cfg.modules.has_objects() {
-                let v = wm.valid();
-                let out = v.forward(&to_model_batch(&batch, &wm_cfg, &Device::flex()));
+                let host_batch = to_model_batch(&batch, &wm_cfg, &Device::flex());
+                let out = wm.valid().forward(&host_batch);
                 let rec = out.reconstructed_objects.expect("objects on");
-                let real = to_model_batch(&batch, &wm_cfg, &Device::flex())
-                    .observation
-                    .objects
-                    .expect("objects on");
+                let real = host_batch.observation.objects.expect("objects on");
                 let [_, _, k, d] = rec.dims();
                 let err: Tensor<2> = (rec - real)
                     .abs()
