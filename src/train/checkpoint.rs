@@ -15,6 +15,7 @@
 use crate::agent::returns::ReturnNormalizer;
 use crate::agent::{ActorCritic, AgentConfig};
 use crate::model::{WorldModel, WorldModelConfig};
+use burn::module::Module;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -123,9 +124,7 @@ pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoi
         why,
     };
     let p = tmp.join("world_model.safetensors");
-    s.world_model
-        .save_into(&mut SafetensorsStore::from_file(&p).overwrite(true))
-        .map_err(|e| corrupt(&p, e.to_string()))?;
+    save_world_model(s.world_model, &p).map_err(|e| corrupt(&p, e))?;
     if let Some(ms) = std::env::var("OCTORM_TEST_CHECKPOINT_PAUSE_MS")
         .ok()
         .and_then(|v| v.parse().ok())
@@ -224,6 +223,15 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
     })
 }
 
+/// Writes the world model's weights and batch-norm statistics to a safetensors file.
+pub fn save_world_model(wm: &WorldModel, path: &Path) -> Result<(), String> {
+    // burn saves a running statistic as last folded, one update behind the value the model
+    // uses; `valid()` folds the pending update in (the statistics are shared, so `wm` sees it).
+    let _ = wm.valid();
+    wm.save_into(&mut SafetensorsStore::from_file(path).overwrite(true))
+        .map_err(|e| e.to_string())
+}
+
 /// Loads module weights from a safetensors file into `module`, which must have the same
 /// structure (built from the checkpoint's own config).
 pub fn load_weights<M: ModuleSnapshot>(module: &mut M, path: &Path) -> Result<(), CheckpointError> {
@@ -273,4 +281,58 @@ pub fn load_optimizer(
         path: path.to_path_buf(),
         why: format!("cannot read optimiser state ({e})"),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::WorldModelOptimizer;
+    use crate::model::config::ModuleSelection;
+    use crate::model::world_model::tests::{random_batch, tiny_config};
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    fn max_abs_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    #[test]
+    fn a_trained_model_saved_and_loaded_encodes_and_predicts_the_same() {
+        let device = Device::flex().autodiff();
+        device.seed(9);
+        let cfg = tiny_config(ModuleSelection::Both);
+        let mut model = cfg.init(&device);
+        let mut optim = WorldModelOptimizer::new(&cfg);
+        // Training moves the weights and the batch-norm running statistics away from their
+        // initial values; both must survive the file.
+        for _ in 0..3 {
+            let batch = random_batch(&cfg, 2, 4, &device);
+            model = optim.step(model, &batch).0;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("wm.safetensors");
+        save_world_model(&model, &path).unwrap();
+        let mut loaded = cfg.init(&device);
+        load_weights(&mut loaded, &path).unwrap();
+
+        let plain = Device::flex();
+        let (a, b) = (model.valid(), loaded.valid());
+        let fresh = cfg.init(&plain);
+        let batch = random_batch(&cfg, 2, 4, &plain);
+        let (pa, pb) = (a.encode(&batch.observation), b.encode(&batch.observation));
+        let (va, vb) = (pa.visual.unwrap(), pb.visual.unwrap());
+        assert!(
+            max_abs_diff(va.clone(), vb) < 1e-6,
+            "visual posteriors differ"
+        );
+        let vf = fresh.encode(&batch.observation).visual.unwrap();
+        assert!(max_abs_diff(va, vf) > 1e-3, "training changed nothing");
+        assert!(max_abs_diff(pa.objects.unwrap(), pb.objects.unwrap()) < 1e-6);
+        let hidden = Tensor::<4>::random(
+            [2, 4, cfg.tokens_per_step(), cfg.d_model],
+            Distribution::Normal(0.0, 1.0),
+            &plain,
+        );
+        let (ha, hb) = (a.reward_logits(hidden.clone()), b.reward_logits(hidden));
+        assert!(max_abs_diff(ha, hb) < 1e-5, "reward predictions differ");
+    }
 }
