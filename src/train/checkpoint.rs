@@ -124,7 +124,7 @@ pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoi
         why,
     };
     let p = tmp.join("world_model.safetensors");
-    save_world_model(s.world_model, &p).map_err(|e| corrupt(&p, e))?;
+    save_weights(s.world_model, &p)?;
     if let Some(ms) = std::env::var("OCTORM_TEST_CHECKPOINT_PAUSE_MS")
         .ok()
         .and_then(|v| v.parse().ok())
@@ -133,9 +133,7 @@ pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoi
         std::thread::sleep(std::time::Duration::from_millis(ms));
     }
     let p = tmp.join("agent.safetensors");
-    s.agent
-        .save_into(&mut SafetensorsStore::from_file(&p).overwrite(true))
-        .map_err(|e| corrupt(&p, e.to_string()))?;
+    save_weights(s.agent, &p)?;
     let p = tmp.join("world_model_optim.bpk");
     s.world_model_optim
         .save(&p)
@@ -223,13 +221,22 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
     })
 }
 
-/// Writes the world model's weights and batch-norm statistics to a safetensors file.
-pub fn save_world_model(wm: &WorldModel, path: &Path) -> Result<(), String> {
+/// Writes a module's weights and running statistics (batch norm) to a safetensors file; the
+/// counterpart of [`load_weights`].
+pub fn save_weights<M: Module + ModuleSnapshot>(
+    module: &M,
+    path: &Path,
+) -> Result<(), CheckpointError> {
     // burn saves a running statistic as last folded, one update behind the value the model
-    // uses; `valid()` folds the pending update in (the statistics are shared, so `wm` sees it).
-    let _ = wm.valid();
-    wm.save_into(&mut SafetensorsStore::from_file(path).overwrite(true))
-        .map_err(|e| e.to_string())
+    // uses; `valid()` folds the pending update in (the statistics are shared, so `module` sees
+    // it).
+    let _ = module.valid();
+    module
+        .save_into(&mut SafetensorsStore::from_file(path).overwrite(true))
+        .map_err(|e| CheckpointError::Corrupt {
+            path: path.to_path_buf(),
+            why: e.to_string(),
+        })
 }
 
 /// Loads module weights from a safetensors file into `module`, which must have the same
@@ -288,12 +295,8 @@ mod tests {
     use super::*;
     use crate::model::WorldModelOptimizer;
     use crate::model::config::ModuleSelection;
-    use crate::model::world_model::tests::{random_batch, tiny_config};
+    use crate::model::world_model::tests::{max_abs_diff, random_batch, tiny_config};
     use burn::tensor::{Device, Distribution, Tensor};
-
-    fn max_abs_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
-        (a - b).abs().max().into_scalar::<f32>()
-    }
 
     #[test]
     fn a_trained_model_saved_and_loaded_encodes_and_predicts_the_same() {
@@ -310,7 +313,7 @@ mod tests {
         }
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("wm.safetensors");
-        save_world_model(&model, &path).unwrap();
+        save_weights(&model, &path).unwrap();
         let mut loaded = cfg.init(&device);
         load_weights(&mut loaded, &path).unwrap();
 
