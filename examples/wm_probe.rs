@@ -11,6 +11,8 @@
 //! weights and `OCTORM_PROBE_FREE_BITS=B` the free bits; `OCTORM_PROBE_SYNTH_REWARD=ball|paddle|rel`
 //! replaces every reward event by a synthetic one (object 0 or object 1 in the left half, or the
 //! two within 0.15 of each other), to tell single-object from relational reward learning apart.
+//! `OCTORM_PROBE_SET=world_model.modules=objects,...` applies config overrides (as `--set`)
+//! to the fresh world model, e.g. to fit another module selection to the same replay.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -28,8 +30,17 @@ fn main() -> anyhow::Result<()> {
     let ckpt = checkpoint::resolve(std::path::Path::new(path))?;
     let steps: usize = args.get(1).map_or(Ok(2000), |s| s.parse())?;
     let meta = checkpoint::load_meta(&ckpt)?;
-    let config = octorm::config::parse("config.toml", &meta.config, &[])?;
-    let mut wm_cfg = meta.world_model.clone();
+    // OCTORM_PROBE_SET="a.b=v,c.d=w": config overrides, as `--set`, for the fresh world model.
+    let overrides: Vec<String> = std::env::var("OCTORM_PROBE_SET")
+        .map(|s| s.split(',').map(str::to_owned).collect())
+        .unwrap_or_default();
+    let config = octorm::config::parse("config.toml", &meta.config, &overrides)?;
+    let mut wm_cfg = if overrides.is_empty() {
+        meta.world_model.clone()
+    } else {
+        let w = &meta.world_model;
+        settings::world_model_config(&config, w.num_actions, w.obj_dim)
+    };
     if let Some(lr) = args.get(2) {
         wm_cfg.lr = lr.parse()?;
     }

@@ -168,7 +168,8 @@ pub enum BenchCommand {
 
 #[derive(Debug, Args)]
 pub struct WorldModelBenchArgs {
-    /// Cases: small, paper-both-k2, paper-both-k3, paper-visual, paper-objects-k2, or all.
+    /// Cases: small, paper-both-k2, paper-both-k3, paper-visual, paper-objects-k2,
+    /// target-both-k2, or all.
     #[arg(default_value = "small")]
     pub cases: Vec<String>,
     /// Timed repetitions per part (the median is reported).

@@ -48,8 +48,8 @@ impl BenchCase {
 }
 
 /// All known cases: the paper's sizes (Cutie 2048-d objects, 18 actions) for K = 2 and 3 with
-/// both modules, visual only (STORM) and objects only, and a small configuration that runs in
-/// seconds on a CPU.
+/// both modules, visual only (STORM) and objects only, the paper's K = 2 model at the training
+/// issue's target shape, and a small configuration that runs in seconds on a CPU.
 pub fn cases() -> Vec<BenchCase> {
     let small = WorldModelConfig {
         obj_dim: 128,
@@ -70,6 +70,14 @@ pub fn cases() -> Vec<BenchCase> {
         BenchCase::paper("paper-both-k3", ModuleSelection::Both, 3),
         BenchCase::paper("paper-visual", ModuleSelection::Visual, 0),
         BenchCase::paper("paper-objects-k2", ModuleSelection::Objects, 2),
+        // The shape of the training issue's speed target (README, "Benchmarks"): a world-model
+        // batch of 16 x 32 and a quarter of the 512-trajectory imagination, the share of one
+        // imagination that each gradient step carries when imagination runs every fourth step.
+        BenchCase {
+            train_batch: 16,
+            imagine_batch: 128,
+            ..BenchCase::paper("target-both-k2", ModuleSelection::Both, 2)
+        },
         BenchCase {
             name: "small",
             config: small,
