@@ -1,9 +1,9 @@
 //! World-model timing: `cargo bench --bench world_model [-- CASE ...]`.
 //!
 //! Cases (default `small`): paper-both-k2, paper-both-k3, paper-visual, paper-objects-k2,
-//! target-both-k2, small, or `all`. Environment: `OCTORM_BENCH_CASES` (comma-separated, used when no case is named on
-//! the command line), `OCTORM_BENCH_REPS` (default 3), `OCTORM_BENCH_WARMUP` (default 1),
-//! `OCTORM_BENCH_PARTS` (`all`, `train` or `imagine`).
+//! target-both-k2, small, or `all`. Environment: `OCTORM_BENCH_CASES` (comma-separated, used
+//! when no case is named on the command line), `OCTORM_BENCH_REPS` (default 3),
+//! `OCTORM_BENCH_WARMUP` (default 1), `OCTORM_BENCH_PARTS` (`all`, `train` or `imagine`).
 
 use std::process::ExitCode;
 

@@ -71,8 +71,8 @@ pub fn cases() -> Vec<BenchCase> {
         BenchCase::paper("paper-visual", ModuleSelection::Visual, 0),
         BenchCase::paper("paper-objects-k2", ModuleSelection::Objects, 2),
         // The shape of the training issue's speed target (README, "Benchmarks"): a world-model
-        // batch of 16 x 32 and a quarter of the 512-trajectory imagination, the share of one
-        // imagination that each gradient step carries when imagination runs every fourth step.
+        // batch of 16 x 32 and a quarter of a 4 x 128 = 512-trajectory imagination, which is
+        // how that target counts imagination into one amortised train step.
         BenchCase {
             train_batch: 16,
             imagine_batch: 128,
