@@ -107,11 +107,22 @@ pub struct ExtractArgs {
     #[arg(long, default_value_t = 500)]
     pub steps: u64,
     /// Output directory for extract.gif.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", default_value = "runs/extract")]
     pub out: PathBuf,
     /// Seed for the environment and the random actions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Read the frames from DIR/00000.png, 00001.png, ... (one episode) instead of playing
+    /// the environment; `--steps` is then ignored.
+    #[arg(long, value_name = "DIR")]
+    pub frames: Option<PathBuf>,
+    /// Also write every frame used as DIR/00000.png, ... (to re-run the same frames elsewhere).
+    #[arg(long, value_name = "DIR")]
+    pub save_frames: Option<PathBuf>,
+    /// Write the features as JSON lines, one per frame:
+    /// `{"frame": i, "episode": e, "present": [..], "features": [[..], ..]}`.
+    #[arg(long, value_name = "FILE")]
+    pub features: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -164,6 +175,24 @@ pub struct EvalArgs {
 pub enum BenchCommand {
     /// A world-model gradient step and a 512 x 16 imagination (context 4), in ms per part.
     WorldModel(WorldModelBenchArgs),
+    /// Per-frame latency of the configured object extractor on random-policy frames, in total
+    /// and per model graph (Cutie, SAM2).
+    Extractor(ExtractorBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ExtractorBenchArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Timed frames (one episode's worth of steady state after the warm-up).
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
+    /// Untimed frames first (working memory fills in 5 x 4 = 20 frames for Cutie).
+    #[arg(long, default_value_t = 20)]
+    pub warmup: usize,
+    /// Seed for the environment and the random actions.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(Debug, Args)]
@@ -204,10 +233,11 @@ pub fn main() -> ExitCode {
             for cause in err.chain().skip(1) {
                 eprintln!("  caused by: {cause}");
             }
-            if err
-                .chain()
-                .any(|c| c.downcast_ref::<ConfigError>().is_some())
-            {
+            if err.chain().any(|c| {
+                c.downcast_ref::<ConfigError>().is_some()
+                    || c.downcast_ref::<crate::objects::BuildError>()
+                        .is_some_and(|e| e.is_config())
+            }) {
                 ExitCode::from(2)
             } else {
                 ExitCode::FAILURE
@@ -223,6 +253,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Bench(BenchCommand::WorldModel(args)) => commands::bench::world_model(args),
+        Command::Bench(BenchCommand::Extractor(args)) => commands::bench::extractor(args),
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Extract(args) => commands::extract::run(args),
     }

@@ -341,3 +341,33 @@ fn ctrl_c_checkpoints_and_exits_130() {
             .is_file()
     );
 }
+
+/// The paper's extractor in the loop: a 60-step run whose object features come from the Cutie
+/// fixture graphs (catch frames resized to the fixture's 120x160) writes a checkpoint that
+/// `eval` reads back with the same extractor.
+#[test]
+fn train_and_eval_with_the_cutie_fixture() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let rd = run_dir.to_str().unwrap();
+    let mut args = train_args(rd, "train.total_steps=60");
+    args.extend_from_slice(&[
+        "--set",
+        "train.warmup_steps=30",
+        "--set",
+        "objects.extractor=cutie",
+        "--set",
+        "objects.model_dir=tests/fixtures/onnx/cutie",
+        "--set",
+        "objects.onnx.threads=1",
+    ]);
+    let run = octorm(&args);
+    ok(&run);
+    let log = std::fs::read_to_string(run_dir.join("train.log")).unwrap();
+    assert!(log.contains("objects: cutie ("), "{log}");
+    let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step-000000060");
+    let m = metrics(&run_dir);
+    assert!(m.iter().any(|v| v["kind"] == "train"), "no train lines");
+    ok(&eval_one(&run_dir));
+}

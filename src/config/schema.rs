@@ -119,6 +119,10 @@ pub enum ExtractorKind {
     /// The embedded, model-free extractor prompted by the annotation set.
     #[default]
     Builtin,
+    /// Cutie (the paper's extractor) as ONNX graphs in `objects.model_dir` (`models/README.md`).
+    Cutie,
+    /// SAM2 as ONNX graphs in `objects.model_dir`: the 256-d object pointer per object.
+    Sam2,
     /// No object features (only valid with `world_model.modules = "visual"`).
     None,
 }
@@ -134,6 +138,38 @@ pub struct ObjectsSection {
     /// the working directory, then in the source tree octorm was built from.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub annotations: Option<PathBuf>,
+    /// For `cutie` and `sam2`: the export folder holding `manifest.json` and its graphs
+    /// (`models/README.md`); a relative path is looked up like `annotations`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_dir: Option<PathBuf>,
+    /// When set, the extractor must make features of this length (2048 for the paper's Cutie,
+    /// 256 for SAM2): a guard against pointing `model_dir` at the wrong export.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feature_dim: Option<usize>,
+    pub onnx: OnnxSection,
+}
+
+/// `[objects.onnx]`: how ONNX Runtime runs the `cutie` and `sam2` graphs.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OnnxSection {
+    /// The ONNX Runtime shared library (`libonnxruntime.so`). Unset: `ORT_DYLIB_PATH`, then the
+    /// `onnxruntime` Python wheel of `python3` (or the project's `.venv`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub library: Option<PathBuf>,
+    /// Intra-op threads per graph; 0 lets ONNX Runtime choose (one per core).
+    pub threads: usize,
+    pub provider: OnnxProvider,
+}
+
+/// Which ONNX Runtime execution provider runs the graphs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnnxProvider {
+    #[default]
+    Cpu,
+    /// CUDA, when the runtime library was built with it (falls back to the CPU with a warning).
+    Cuda,
 }
 
 /// Which input modules the world model uses (`"both"`, `"objects"`, `"visual"`); the model's

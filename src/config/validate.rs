@@ -152,11 +152,18 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
             || {
                 format!(
                     "is \"none\" but the object module is on (world_model.modules = \"{}\"); \
-                 accepted: \"builtin\", or set world_model.modules = \"visual\"",
+                 accepted: \"builtin\", \"cutie\", \"sam2\", or set world_model.modules = \"visual\"",
                     modules_name(wm.modules)
                 )
             },
         );
+    }
+    if matches!(o.extractor, ExtractorKind::Cutie | ExtractorKind::Sam2) {
+        v.check(o.model_dir.is_some(), "objects.model_dir", || {
+            "is not set, but objects.extractor names an ONNX model; set it to the export folder \
+             holding manifest.json (see models/README.md)"
+                .to_string()
+        });
     }
     for (i, name) in o.names.iter().enumerate() {
         v.check(!name.trim().is_empty(), "objects.names", || {

@@ -6,13 +6,17 @@
 //! a dimension known up front, plus presence flags. A lost object's vector is all zeros, which is
 //! what the world model is trained to read as "absent".
 //!
-//! Extractors: [`builtin::BuiltinExtractor`] (pure Rust, no model file, the default). The ONNX
-//! extractors (Cutie, SAM2) will sit behind the same trait.
+//! Extractors: [`builtin::BuiltinExtractor`] (pure Rust, no model file, the default), and the
+//! paper's segmentation models as ONNX graphs ([`cutie::CutieExtractor`],
+//! [`sam2::Sam2Extractor`]; contract in `models/README.md`), all behind the same trait.
 
 pub mod annotation;
 pub mod builtin;
+pub mod cutie;
 pub mod draw;
+pub mod onnx;
 pub mod rules;
+pub mod sam2;
 pub mod segment;
 
 pub use annotation::{AnnotatedFrame, AnnotationError, AnnotationSet, Mask, ObjectsFile};
@@ -47,6 +51,9 @@ pub struct ObjectFrame {
     pub boxes: Vec<Option<BoundingBox>>,
     /// Each present object's pixel centroid `(x, y)`; `None` when absent.
     pub centroids: Vec<Option<(f32, f32)>>,
+    /// The segmentation at the frame's resolution, for extractors that make one (ids as in
+    /// annotation masks).
+    pub mask: Option<Mask>,
 }
 
 impl ObjectFrame {
@@ -57,7 +64,46 @@ impl ObjectFrame {
             present: vec![false; num_objects],
             boxes: vec![None; num_objects],
             centroids: vec![None; num_objects],
+            mask: None,
         }
+    }
+
+    /// Stores a segmentation and takes each present object's box and centroid from it (an
+    /// object flagged present whose mask is empty keeps no box).
+    pub fn set_mask(&mut self, mask: Mask) {
+        let k = self.num_objects();
+        let mut sums = vec![(0usize, 0f64, 0f64); k];
+        let mut boxes: Vec<Option<BoundingBox>> = vec![None; k];
+        for y in 0..mask.height {
+            for x in 0..mask.width {
+                let id = mask.get(x, y) as usize;
+                if id == 0 || id > k {
+                    continue;
+                }
+                let s = &mut sums[id - 1];
+                s.0 += 1;
+                s.1 += x as f64;
+                s.2 += y as f64;
+                let b = boxes[id - 1].get_or_insert(BoundingBox {
+                    x0: x,
+                    y0: y,
+                    x1: x + 1,
+                    y1: y + 1,
+                });
+                b.x0 = b.x0.min(x);
+                b.y0 = b.y0.min(y);
+                b.x1 = b.x1.max(x + 1);
+                b.y1 = b.y1.max(y + 1);
+            }
+        }
+        for o in 0..k {
+            let (n, sx, sy) = sums[o];
+            if self.present[o] && n > 0 {
+                self.boxes[o] = boxes[o];
+                self.centroids[o] = Some(((sx / n as f64) as f32, (sy / n as f64) as f32));
+            }
+        }
+        self.mask = Some(mask);
     }
 
     pub fn num_objects(&self) -> usize {
@@ -82,10 +128,17 @@ pub trait ObjectExtractor {
     fn extract(&mut self, frame: &Frame) -> Result<ObjectFrame, ExtractError>;
     /// One line for logs.
     fn describe(&self) -> String;
+    /// Time spent per model graph since the last call, `(graph, total, calls)`, and resets
+    /// the counters; empty for extractors without graphs.
+    fn take_timings(&mut self) -> Vec<(String, std::time::Duration, u64)> {
+        Vec::new()
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExtractError {
+    #[error(transparent)]
+    Onnx(#[from] onnx::OnnxError),
     #[error("frame is {got_w}x{got_h} (WxH) but the annotation set was made at {want_w}x{want_h}")]
     FrameSize {
         got_w: usize,
@@ -110,6 +163,22 @@ pub enum BuildError {
     },
     #[error(transparent)]
     Builtin(#[from] builtin::BuiltinError),
+    #[error("cannot load the {model} export in {}", dir.display())]
+    Onnx {
+        model: &'static str,
+        dir: PathBuf,
+        #[source]
+        source: Box<onnx::OnnxError>,
+    },
+    #[error(
+        "objects.feature_dim = {config} but the export in {} makes {manifest}-d features",
+        dir.display()
+    )]
+    FeatureDim {
+        dir: PathBuf,
+        config: usize,
+        manifest: usize,
+    },
     #[error(
         "the config names objects [{}] but the annotation set {} names [{}]; they must be the same, in the same order",
         config.join(", "), path.display(), set.join(", ")
@@ -121,11 +190,30 @@ pub enum BuildError {
     },
 }
 
+impl BuildError {
+    /// Whether the config (not the machine or the files) is at fault: exit code 2.
+    pub fn is_config(&self) -> bool {
+        matches!(
+            self,
+            Self::NoAnnotations | Self::NamesDiffer { .. } | Self::FeatureDim { .. }
+        ) || matches!(
+            self,
+            Self::Onnx { source, .. } if matches!(**source, onnx::OnnxError::Manifest { .. })
+        )
+    }
+}
+
 /// Where an annotation set path from a config points: relative paths are tried against the
 /// working directory, then against the source tree octorm was built from, so the shipped
 /// configs find the shipped annotation sets when run from elsewhere in a checkout or after
 /// `cargo install` on the same machine.
 pub fn resolve_annotations(path: &Path) -> PathBuf {
+    resolve_path(path)
+}
+
+/// Resolves a config path the way [`resolve_annotations`] does (working directory, then the
+/// source tree).
+pub fn resolve_path(path: &Path) -> PathBuf {
     if path.is_absolute() || path.exists() {
         return path.to_path_buf();
     }
@@ -147,6 +235,35 @@ pub fn build(section: &ObjectsSection) -> Result<Option<Box<dyn ObjectExtractor>
             let set = load_for(section)?;
             let extractor = BuiltinExtractor::new(&set, &BuiltinConfig::default())?;
             Ok(Some(Box::new(extractor)))
+        }
+        ExtractorKind::Cutie | ExtractorKind::Sam2 => {
+            let set = load_for(section)?;
+            let dir = resolve_path(section.model_dir.as_deref().unwrap_or(Path::new("")));
+            let model = if section.extractor == ExtractorKind::Cutie {
+                "cutie"
+            } else {
+                "sam2"
+            };
+            let wrap = |source| BuildError::Onnx {
+                model,
+                dir: dir.clone(),
+                source: Box::new(source),
+            };
+            let extractor: Box<dyn ObjectExtractor> = if section.extractor == ExtractorKind::Cutie {
+                Box::new(cutie::CutieExtractor::new(&set, &dir, &section.onnx).map_err(wrap)?)
+            } else {
+                Box::new(sam2::Sam2Extractor::new(&set, &dir, &section.onnx).map_err(wrap)?)
+            };
+            if let Some(want) = section.feature_dim
+                && want != extractor.feature_dim()
+            {
+                return Err(BuildError::FeatureDim {
+                    dir,
+                    config: want,
+                    manifest: extractor.feature_dim(),
+                });
+            }
+            Ok(Some(extractor))
         }
     }
 }

@@ -1,0 +1,614 @@
+//! Cutie as ONNX graphs, with its inference state in the host, as Cutie's `InferenceCore` runs
+//! it under OC-STORM (the contract and the step are in `models/README.md`, section "Cutie").
+//!
+//! The annotation frames become the permanent memory once, when the extractor is built. Each
+//! episode then starts with an empty working memory; a frame is memorised every `mem_every`
+//! steps into a FIFO of `max_working_frames`; the top-k readout (inside the `readout` graph)
+//! reads permanent and working memory together. The object feature is the object
+//! transformer's first `feature_queries` queries after its last block, zero when the object wins
+//! no pixel of the attention-guidance mask.
+//!
+//! Where upstream and OC-STORM differ from this host: OC-STORM runs Cutie under fp16 autocast;
+//! this host runs whatever precision the export has (fp32 unless exported otherwise).
+
+use super::annotation::AnnotationSet;
+use super::onnx::{self, Dim, Graph, Manifest, OnnxError, Preprocess, f32_port};
+use super::{ExtractError, ObjectExtractor, ObjectFrame};
+use crate::config::OnnxSection;
+use crate::env::Frame;
+use serde::Deserialize;
+use std::collections::VecDeque;
+use std::path::Path;
+
+/// `dims` of a Cutie manifest.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CutieDims {
+    pub key: usize,
+    pub value: usize,
+    pub sensory: usize,
+    pub pixel: usize,
+    pub embed: usize,
+    pub queries: usize,
+    pub feature_queries: usize,
+    pub ms: [usize; 3],
+    pub stride: usize,
+}
+
+/// `inference` of a Cutie manifest: the host's memory schedule.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CutieInference {
+    pub mem_every: usize,
+    pub max_working_frames: usize,
+    pub stagger_updates: usize,
+    pub top_k: usize,
+}
+
+/// One memorised frame: `key [Ck, hw]`, `shrinkage [hw]`, `value [K, Cv, hw]`.
+#[derive(Debug, Clone)]
+struct MemoryFrame {
+    key: Vec<f32>,
+    shrinkage: Vec<f32>,
+    value: Vec<f32>,
+}
+
+/// The memory as the `readout` graph takes it, rebuilt only when a frame joins or leaves.
+#[derive(Debug, Default)]
+struct Bank {
+    key: Vec<f32>,
+    shrinkage: Vec<f32>,
+    value: Vec<f32>,
+    tokens: usize,
+}
+
+struct ImageFeatures {
+    f8: Vec<f32>,
+    f4: Vec<f32>,
+    pix_feat: Vec<f32>,
+    key: Vec<f32>,
+    shrinkage: Vec<f32>,
+    selection: Vec<f32>,
+}
+
+pub struct CutieExtractor {
+    names: Vec<String>,
+    dims: CutieDims,
+    inference: CutieInference,
+    feature_dim: usize,
+    prep: Preprocess,
+    /// `(h, w)` at stride 16.
+    grid: (usize, usize),
+    encode_image: Graph,
+    encode_mask: Graph,
+    readout: Graph,
+    decode: Graph,
+    permanent: Vec<MemoryFrame>,
+    working: VecDeque<MemoryFrame>,
+    bank: Bank,
+    bank_stale: bool,
+    /// `[K, Q, C + 1]` running sums.
+    obj_memory: Vec<f32>,
+    /// `[K, Cs, h, w]`.
+    sensory: Vec<f32>,
+    /// `[K, H, W]` object probabilities of the previous frame.
+    last_mask: Vec<f32>,
+    t: i64,
+    last_mem_t: i64,
+    stagger: Vec<i64>,
+    describe: String,
+}
+
+impl std::fmt::Debug for CutieExtractor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.describe)
+    }
+}
+
+/// The decoder-sensory update offsets (Cutie's `stagger_ti`).
+fn stagger_set(mem_every: usize, stagger_updates: usize) -> Vec<i64> {
+    if stagger_updates >= mem_every {
+        (1..=mem_every as i64).collect()
+    } else if stagger_updates == 1 {
+        vec![1]
+    } else {
+        (0..stagger_updates)
+            .map(|i| {
+                let x = 1.0 + (mem_every as f64 - 1.0) * i as f64 / (stagger_updates - 1) as f64;
+                x.round_ties_even() as i64
+            })
+            .collect()
+    }
+}
+
+/// Cutie's `aggregate` then softmax: object probabilities `[K, n]` (any layout) with the
+/// background prepended, as per-class logits `[K + 1, n]`.
+fn aggregate_logits(probs: &[f32], k: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; (k + 1) * n];
+    let logit = |q: f32| {
+        let q = q.clamp(1e-7, 1.0 - 1e-7);
+        (q / (1.0 - q)).ln()
+    };
+    for i in 0..n {
+        let mut bg = 1.0f32;
+        for o in 0..k {
+            bg *= 1.0 - probs[o * n + i];
+        }
+        out[i] = logit(bg);
+        for o in 0..k {
+            out[(o + 1) * n + i] = logit(probs[o * n + i]);
+        }
+    }
+    out
+}
+
+/// Softmax over the class axis of `[C, n]`, in place.
+fn softmax_classes(x: &mut [f32], c: usize, n: usize) {
+    for i in 0..n {
+        let max = (0..c)
+            .map(|j| x[j * n + i])
+            .fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0f32;
+        for j in 0..c {
+            let e = (x[j * n + i] - max).exp();
+            x[j * n + i] = e;
+            sum += e;
+        }
+        for j in 0..c {
+            x[j * n + i] /= sum;
+        }
+    }
+}
+
+impl CutieExtractor {
+    pub fn new(
+        set: &AnnotationSet,
+        model_dir: &Path,
+        section: &OnnxSection,
+    ) -> Result<Self, OnnxError> {
+        let manifest = Manifest::load(model_dir, "cutie")?;
+        let dims: CutieDims = manifest.block(model_dir, "dims")?;
+        let inference: CutieInference = manifest.block(model_dir, "inference")?;
+        let mpath = model_dir.join("manifest.json");
+        let bad = |message: String| OnnxError::Manifest {
+            path: mpath.clone(),
+            message,
+        };
+        let [rh, rw] = manifest.resolution;
+        if dims.stride == 0 || rh % dims.stride != 0 || rw % dims.stride != 0 {
+            return Err(bad(format!(
+                "resolution {rh}x{rw} is not a multiple of the stride {}",
+                dims.stride
+            )));
+        }
+        if dims.feature_queries * dims.embed != manifest.feature_dim
+            || dims.feature_queries > dims.queries
+        {
+            return Err(bad(format!(
+                "feature_dim {} is not dims.feature_queries {} x dims.embed {} (with feature_queries <= queries {})",
+                manifest.feature_dim, dims.feature_queries, dims.embed, dims.queries
+            )));
+        }
+        if inference.mem_every == 0 {
+            return Err(bad("inference.mem_every must be at least 1".into()));
+        }
+        let k = set.names().len();
+        let env = onnx::environment(section)?;
+        let (h, w) = (rh / dims.stride, rw / dims.stride);
+        let (ck, cv, cs, cp, c, q) = (
+            dims.key,
+            dims.value,
+            dims.sensory,
+            dims.pixel,
+            dims.embed,
+            dims.queries,
+        );
+        let [c16, c8, c4] = dims.ms;
+        use Dim::{Any, Is};
+        let img = f32_port("image", &[Is(1), Is(3), Is(rh), Is(rw)]);
+        let pix = f32_port("pix_feat", &[Is(1), Is(cp), Is(h), Is(w)]);
+        let sens = f32_port("sensory", &[Is(k), Is(cs), Is(h), Is(w)]);
+        let sens_out = f32_port("sensory_out", &[Is(k), Is(cs), Is(h), Is(w)]);
+        let f8 = f32_port("f8", &[Is(1), Is(c8), Is(2 * h), Is(2 * w)]);
+        let f4 = f32_port("f4", &[Is(1), Is(c4), Is(4 * h), Is(4 * w)]);
+        let key = f32_port("key", &[Is(1), Is(ck), Is(h), Is(w)]);
+        let sel = f32_port("selection", &[Is(1), Is(ck), Is(h), Is(w)]);
+        let readout_port = f32_port("readout", &[Is(k), Is(c), Is(h), Is(w)]);
+        let load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
+            Graph::load(env, section, &manifest, model_dir, name, inputs, outputs)
+        };
+        let encode_image = load(
+            "encode_image",
+            std::slice::from_ref(&img),
+            &[
+                f32_port("f16", &[Is(1), Is(c16), Is(h), Is(w)]),
+                f8.clone(),
+                f4.clone(),
+                pix.clone(),
+                key.clone(),
+                f32_port("shrinkage", &[Is(1), Is(1), Is(h), Is(w)]),
+                sel.clone(),
+            ],
+        )?;
+        let encode_mask = load(
+            "encode_mask",
+            &[
+                img.clone(),
+                pix.clone(),
+                sens.clone(),
+                f32_port("masks", &[Is(k), Is(rh), Is(rw)]),
+            ],
+            &[
+                f32_port("value", &[Is(k), Is(cv), Is(h), Is(w)]),
+                sens_out.clone(),
+                f32_port("summary", &[Is(k), Is(q), Is(c + 1)]),
+            ],
+        )?;
+        let readout = load(
+            "readout",
+            &[
+                key,
+                sel,
+                f32_port("mem_key", &[Is(ck), Any]),
+                f32_port("mem_shrinkage", &[Is(1), Any]),
+                f32_port("mem_value", &[Is(k), Is(cv), Any]),
+                pix,
+                sens.clone(),
+                f32_port("last_mask", &[Is(k), Is(rh), Is(rw)]),
+                f32_port("obj_memory", &[Is(k), Is(q), Is(c + 1)]),
+            ],
+            &[
+                readout_port.clone(),
+                f32_port("query", &[Is(k), Is(q), Is(c)]),
+                f32_port("fg_pixels", &[Is(k)]),
+            ],
+        )?;
+        let decode = load(
+            "decode",
+            &[f8, f4, readout_port, sens],
+            &[f32_port("logits", &[Is(k), Is(4 * h), Is(4 * w)]), sens_out],
+        )?;
+        let describe = format!(
+            "cutie ({}, {} objects, {}x{} input, {} annotation frames, mem every {}, {} working frames)",
+            model_dir.display(),
+            k,
+            rh,
+            rw,
+            set.frames.len(),
+            inference.mem_every,
+            inference.max_working_frames
+        );
+        let mut me = Self {
+            names: set.names().to_vec(),
+            dims,
+            inference,
+            feature_dim: manifest.feature_dim,
+            prep: Preprocess::new(&manifest),
+            grid: (h, w),
+            encode_image,
+            encode_mask,
+            readout,
+            decode,
+            permanent: Vec::new(),
+            working: VecDeque::new(),
+            bank: Bank::default(),
+            bank_stale: true,
+            obj_memory: vec![0.0; k * q * (c + 1)],
+            sensory: vec![0.0; k * cs * h * w],
+            last_mask: vec![0.0; k * rh * rw],
+            t: -1,
+            last_mem_t: 0,
+            stagger: stagger_set(inference.mem_every, inference.stagger_updates),
+            describe,
+        };
+        for a in &set.frames {
+            me.prompt(&a.frame, &a.mask)?;
+        }
+        me.reset_state();
+        Ok(me)
+    }
+
+    fn k(&self) -> usize {
+        self.names.len()
+    }
+
+    fn hw(&self) -> usize {
+        self.grid.0 * self.grid.1
+    }
+
+    fn encode(&mut self, image: &[f32]) -> Result<ImageFeatures, OnnxError> {
+        let [rh, rw] = self.prep.resolution;
+        let (h, w) = self.grid;
+        let (ck, cp) = (self.dims.key, self.dims.pixel);
+        let [_, c8, c4] = self.dims.ms;
+        let mut out = self
+            .encode_image
+            .run(
+                vec![("image", onnx::view(&[1, 3, rh, rw], image)?)],
+                &[
+                    ("f8", &[1, c8, 2 * h, 2 * w]),
+                    ("f4", &[1, c4, 4 * h, 4 * w]),
+                    ("pix_feat", &[1, cp, h, w]),
+                    ("key", &[1, ck, h, w]),
+                    ("shrinkage", &[1, 1, h, w]),
+                    ("selection", &[1, ck, h, w]),
+                ],
+            )?
+            .into_iter();
+        let mut next = || out.next().unwrap_or_default();
+        Ok(ImageFeatures {
+            f8: next(),
+            f4: next(),
+            pix_feat: next(),
+            key: next(),
+            shrinkage: next(),
+            selection: next(),
+        })
+    }
+
+    /// Runs the mask encoder on `self.last_mask`; returns the memory frame and updates sensory
+    /// and the object memory.
+    fn memorise(&mut self, image: &[f32], feats: &ImageFeatures) -> Result<MemoryFrame, OnnxError> {
+        let [rh, rw] = self.prep.resolution;
+        let (h, w) = self.grid;
+        let k = self.k();
+        let d = self.dims;
+        let out = self.encode_mask.run(
+            vec![
+                ("image", onnx::view(&[1, 3, rh, rw], image)?),
+                (
+                    "pix_feat",
+                    onnx::view(&[1, d.pixel, h, w], &feats.pix_feat)?,
+                ),
+                ("sensory", onnx::view(&[k, d.sensory, h, w], &self.sensory)?),
+                ("masks", onnx::view(&[k, rh, rw], &self.last_mask)?),
+            ],
+            &[
+                ("value", &[k, d.value, h, w]),
+                ("sensory_out", &[k, d.sensory, h, w]),
+                ("summary", &[k, d.queries, d.embed + 1]),
+            ],
+        )?;
+        let [value, sensory, summary]: [Vec<f32>; 3] =
+            out.try_into().expect("three outputs asked for");
+        self.sensory = sensory;
+        for (m, s) in self.obj_memory.iter_mut().zip(&summary) {
+            *m += s;
+        }
+        self.bank_stale = true;
+        Ok(MemoryFrame {
+            key: feats.key.clone(),
+            shrinkage: feats.shrinkage.clone(),
+            value,
+        })
+    }
+
+    /// One annotation frame: a permanent memory frame with a given mask.
+    fn prompt(&mut self, frame: &Frame, mask: &super::Mask) -> Result<(), OnnxError> {
+        self.t += 1;
+        let k = self.k();
+        let image = self.prep.image(frame);
+        let feats = self.encode(&image)?;
+        let [rh, rw] = self.prep.resolution;
+        let n = rh * rw;
+        let onehot = self.prep.masks(mask, k);
+        let mut probs = aggregate_logits(&onehot, k, n);
+        softmax_classes(&mut probs, k + 1, n);
+        self.last_mask.copy_from_slice(&probs[n..]);
+        let mem = self.memorise(&image, &feats)?;
+        self.permanent.push(mem);
+        self.last_mem_t = self.t;
+        Ok(())
+    }
+
+    fn reset_state(&mut self) {
+        self.t = -1;
+        self.last_mem_t = 0;
+        if !self.working.is_empty() {
+            self.working.clear();
+            self.bank_stale = true;
+        }
+    }
+
+    /// Concatenates permanent and working memory along the token axis.
+    fn rebuild_bank(&mut self) {
+        let hw = self.hw();
+        let (ck, cv, k) = (self.dims.key, self.dims.value, self.k());
+        let frames: Vec<&MemoryFrame> = self.permanent.iter().chain(&self.working).collect();
+        let n = frames.len() * hw;
+        let bank = &mut self.bank;
+        bank.tokens = n;
+        bank.key.clear();
+        bank.key.resize(ck * n, 0.0);
+        bank.shrinkage.clear();
+        bank.value.clear();
+        bank.value.resize(k * cv * n, 0.0);
+        for (fi, f) in frames.iter().enumerate() {
+            for c in 0..ck {
+                bank.key[c * n + fi * hw..c * n + (fi + 1) * hw]
+                    .copy_from_slice(&f.key[c * hw..(c + 1) * hw]);
+            }
+            bank.shrinkage.extend_from_slice(&f.shrinkage);
+            for row in 0..k * cv {
+                bank.value[row * n + fi * hw..row * n + (fi + 1) * hw]
+                    .copy_from_slice(&f.value[row * hw..(row + 1) * hw]);
+            }
+        }
+        self.bank_stale = false;
+    }
+
+    /// Object probabilities `[K + 1, H, W]` from the decoder's stride-4 logits.
+    fn probabilities(&self, logits: &[f32]) -> Vec<f32> {
+        let k = self.k();
+        let [rh, rw] = self.prep.resolution;
+        let (lh, lw) = (4 * self.grid.0, 4 * self.grid.1);
+        let small = lh * lw;
+        let p: Vec<f32> = logits.iter().map(|&x| onnx::sigmoid(x)).collect();
+        let agg = aggregate_logits(&p, k, small);
+        let n = rh * rw;
+        let mut up = vec![0.0f32; (k + 1) * n];
+        for c in 0..=k {
+            onnx::bilinear(
+                &agg[c * small..(c + 1) * small],
+                lh,
+                lw,
+                rh,
+                rw,
+                &mut up[c * n..(c + 1) * n],
+            );
+        }
+        softmax_classes(&mut up, k + 1, n);
+        up
+    }
+
+    fn step(&mut self, frame: &Frame) -> Result<ObjectFrame, OnnxError> {
+        self.t += 1;
+        let d = self.t - self.last_mem_t;
+        let k = self.k();
+        let dims = self.dims;
+        let (h, w) = self.grid;
+        let [rh, rw] = self.prep.resolution;
+        let image = self.prep.image(frame);
+        let feats = self.encode(&image)?;
+        if self.bank_stale {
+            self.rebuild_bank();
+        }
+        let n = self.bank.tokens;
+        let out = self.readout.run(
+            vec![
+                ("key", onnx::view(&[1, dims.key, h, w], &feats.key)?),
+                (
+                    "selection",
+                    onnx::view(&[1, dims.key, h, w], &feats.selection)?,
+                ),
+                ("mem_key", onnx::view(&[dims.key, n], &self.bank.key)?),
+                ("mem_shrinkage", onnx::view(&[1, n], &self.bank.shrinkage)?),
+                (
+                    "mem_value",
+                    onnx::view(&[k, dims.value, n], &self.bank.value)?,
+                ),
+                (
+                    "pix_feat",
+                    onnx::view(&[1, dims.pixel, h, w], &feats.pix_feat)?,
+                ),
+                (
+                    "sensory",
+                    onnx::view(&[k, dims.sensory, h, w], &self.sensory)?,
+                ),
+                ("last_mask", onnx::view(&[k, rh, rw], &self.last_mask)?),
+                (
+                    "obj_memory",
+                    onnx::view(&[k, dims.queries, dims.embed + 1], &self.obj_memory)?,
+                ),
+            ],
+            &[
+                ("readout", &[k, dims.embed, h, w]),
+                ("query", &[k, dims.queries, dims.embed]),
+                ("fg_pixels", &[k]),
+            ],
+        )?;
+        let [readout, query, fg]: [Vec<f32>; 3] = out.try_into().expect("three outputs");
+
+        let out = self.decode.run(
+            vec![
+                ("f8", onnx::view(&[1, dims.ms[1], 2 * h, 2 * w], &feats.f8)?),
+                ("f4", onnx::view(&[1, dims.ms[2], 4 * h, 4 * w], &feats.f4)?),
+                ("readout", onnx::view(&[k, dims.embed, h, w], &readout)?),
+                (
+                    "sensory",
+                    onnx::view(&[k, dims.sensory, h, w], &self.sensory)?,
+                ),
+            ],
+            &[
+                ("logits", &[k, 4 * h, 4 * w]),
+                ("sensory_out", &[k, dims.sensory, h, w]),
+            ],
+        )?;
+        let [logits, sensory]: [Vec<f32>; 2] = out.try_into().expect("two outputs");
+        if self.stagger.contains(&d) {
+            self.sensory = sensory;
+        }
+        let probs = self.probabilities(&logits);
+        let px = rh * rw;
+        self.last_mask.copy_from_slice(&probs[px..]);
+        if d >= self.inference.mem_every as i64 {
+            let mem = self.memorise(&image, &feats)?;
+            self.working.push_back(mem);
+            while self.working.len() > self.inference.max_working_frames {
+                self.working.pop_front();
+            }
+            self.last_mem_t = self.t;
+        }
+
+        let mut objs = ObjectFrame::new(k, self.feature_dim);
+        let per = dims.queries * dims.embed;
+        for o in 0..k {
+            if fg[o] > 0.0 {
+                objs.present[o] = true;
+                objs.features[o * self.feature_dim..(o + 1) * self.feature_dim]
+                    .copy_from_slice(&query[o * per..o * per + self.feature_dim]);
+            }
+        }
+        let mask = self.prep.id_mask(&probs, k + 1, frame.width, frame.height);
+        objs.set_mask(mask);
+        Ok(objs)
+    }
+}
+
+impl ObjectExtractor for CutieExtractor {
+    fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    fn feature_dim(&self) -> usize {
+        self.feature_dim
+    }
+
+    fn reset(&mut self) {
+        self.reset_state();
+    }
+
+    fn extract(&mut self, frame: &Frame) -> Result<ObjectFrame, ExtractError> {
+        Ok(self.step(frame)?)
+    }
+
+    fn describe(&self) -> String {
+        self.describe.clone()
+    }
+
+    fn take_timings(&mut self) -> Vec<(String, std::time::Duration, u64)> {
+        [
+            &mut self.encode_image,
+            &mut self.readout,
+            &mut self.decode,
+            &mut self.encode_mask,
+        ]
+        .into_iter()
+        .map(Graph::take_timing)
+        .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stagger_set_is_every_offset_up_to_mem_every_by_default() {
+        assert_eq!(stagger_set(5, 5), vec![1, 2, 3, 4, 5]);
+        assert_eq!(stagger_set(5, 9), vec![1, 2, 3, 4, 5]);
+        // numpy's round(linspace(1, 5, 3)) = [1, 3, 5].
+        assert_eq!(stagger_set(5, 3), vec![1, 3, 5]);
+    }
+
+    #[test]
+    fn aggregate_of_a_one_hot_mask_keeps_it_nearly_one_hot() {
+        // Two objects, three pixels: object 1, object 2, background.
+        let onehot = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+        let mut p = aggregate_logits(&onehot, 2, 3);
+        softmax_classes(&mut p, 3, 3);
+        // Background row, then the objects.
+        assert!(p[2] > 0.99 && p[3] > 0.99 && p[7] > 0.99);
+        assert!(p[0] < 1e-6 && p[4] < 1e-6);
+    }
+}

@@ -1,0 +1,444 @@
+//! SAM2 as ONNX graphs, with its video memory in the host, as `SAM2VideoPredictor` keeps it
+//! (the contract and the step are in `models/README.md`, section "SAM2").
+//!
+//! The annotation frames are SAM2's conditioning frames: each gives every object a memory and
+//! an object pointer, kept for the whole run. An episode is tracked as if it continued the
+//! prompt video: memory attention reads the conditioning frames and the 6 most recent frames of
+//! the episode, and the pointers of the conditioning frames and the 15 most recent frames. Each
+//! object is tracked independently (SAM2's per-object state), batched over K in every graph.
+//! The object feature is the 256-d object pointer, zero when the object-score logit is not
+//! positive. OC-STORM itself has no SAM2 extractor: this pairing is the paper's alternative.
+
+use super::annotation::AnnotationSet;
+use super::onnx::{self, Dim, Graph, Manifest, OnnxError, Preprocess, f32_port, i64_port};
+use super::{ExtractError, ObjectExtractor, ObjectFrame};
+use crate::config::OnnxSection;
+use crate::env::Frame;
+use serde::Deserialize;
+use std::collections::VecDeque;
+use std::path::Path;
+
+/// `dims` of a SAM2 manifest.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sam2Dims {
+    pub embed: usize,
+    pub mem: usize,
+    pub pointer: usize,
+    pub stride: usize,
+}
+
+/// `inference` of a SAM2 manifest.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sam2Inference {
+    pub num_maskmem: usize,
+    pub max_obj_ptrs: usize,
+}
+
+/// What one frame leaves in memory: `maskmem [K, Cm, h, w]`, `ptr [K, pointer]`.
+#[derive(Debug, Clone)]
+struct Memory {
+    maskmem: Vec<f32>,
+    ptr: Vec<f32>,
+    /// Frame index (annotation frames 0..n, then episode frames n..).
+    index: i64,
+}
+
+struct ImageFeatures {
+    vision: Vec<f32>,
+    high_res_0: Vec<f32>,
+    high_res_1: Vec<f32>,
+}
+
+pub struct Sam2Extractor {
+    names: Vec<String>,
+    dims: Sam2Dims,
+    inference: Sam2Inference,
+    prep: Preprocess,
+    side: usize,
+    grid: usize,
+    encode_image: Graph,
+    memory_attention: Graph,
+    decode: Graph,
+    encode_memory: Graph,
+    prompt_graph: Graph,
+    conditioning: Vec<Memory>,
+    /// Newest last; at most `max_obj_ptrs - 1` frames (the memory reads the last
+    /// `num_maskmem - 1` of them).
+    recent: VecDeque<Memory>,
+    /// Index of the next frame.
+    next_index: i64,
+    describe: String,
+}
+
+impl std::fmt::Debug for Sam2Extractor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.describe)
+    }
+}
+
+impl Sam2Extractor {
+    pub fn new(
+        set: &AnnotationSet,
+        model_dir: &Path,
+        section: &OnnxSection,
+    ) -> Result<Self, OnnxError> {
+        let manifest = Manifest::load(model_dir, "sam2")?;
+        let dims: Sam2Dims = manifest.block(model_dir, "dims")?;
+        let inference: Sam2Inference = manifest.block(model_dir, "inference")?;
+        let bad = |message: String| OnnxError::Manifest {
+            path: model_dir.join("manifest.json"),
+            message,
+        };
+        let [rh, rw] = manifest.resolution;
+        if manifest.frame != manifest.resolution {
+            return Err(bad(format!(
+                "frame {:?} must equal resolution {:?}: SAM2 takes the whole frame, resized",
+                manifest.frame, manifest.resolution
+            )));
+        }
+        if rh != rw || dims.stride == 0 || rh % dims.stride != 0 {
+            return Err(bad(format!(
+                "resolution {rh}x{rw} must be square and a multiple of the stride {}",
+                dims.stride
+            )));
+        }
+        if dims.pointer != manifest.feature_dim {
+            return Err(bad(format!(
+                "feature_dim {} is not dims.pointer {}",
+                manifest.feature_dim, dims.pointer
+            )));
+        }
+        if inference.num_maskmem < 1 || inference.max_obj_ptrs < 1 {
+            return Err(bad(
+                "inference.num_maskmem and inference.max_obj_ptrs must be at least 1".into(),
+            ));
+        }
+        let k = set.names().len();
+        let env = onnx::environment(section)?;
+        let (s, g) = (rh, rh / dims.stride);
+        use Dim::{Any, Is};
+        let vision = f32_port("vision_feat", &[Is(1), Is(dims.embed), Is(g), Is(g)]);
+        let hr0 = f32_port("high_res_0", &[Is(1), Is(32), Is(4 * g), Is(4 * g)]);
+        let hr1 = f32_port("high_res_1", &[Is(1), Is(64), Is(2 * g), Is(2 * g)]);
+        let fused = f32_port("fused_feat", &[Is(k), Is(dims.embed), Is(g), Is(g)]);
+        let mask = f32_port("mask", &[Is(k), Is(s), Is(s)]);
+        let ptr = f32_port("obj_ptr", &[Is(k), Is(dims.pointer)]);
+        let score = f32_port("object_score", &[Is(k)]);
+        let load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
+            Graph::load(env, section, &manifest, model_dir, name, inputs, outputs)
+        };
+        let encode_image = load(
+            "encode_image",
+            &[f32_port("image", &[Is(1), Is(3), Is(s), Is(s)])],
+            &[vision.clone(), hr0.clone(), hr1.clone()],
+        )?;
+        let memory_attention = load(
+            "memory_attention",
+            &[
+                vision.clone(),
+                f32_port("memory", &[Is(k), Any, Is(dims.mem), Is(g), Is(g)]),
+                i64_port("memory_tpos", &[Any]),
+                f32_port("obj_ptrs", &[Is(k), Any, Is(dims.pointer)]),
+                i64_port("ptr_offsets", &[Any]),
+            ],
+            std::slice::from_ref(&fused),
+        )?;
+        let decode = load(
+            "decode",
+            &[fused, hr0.clone(), hr1.clone()],
+            &[
+                f32_port("mask_logits", &[Is(k), Is(4 * g), Is(4 * g)]),
+                ptr.clone(),
+                score.clone(),
+            ],
+        )?;
+        let encode_memory = load(
+            "encode_memory",
+            &[vision.clone(), mask.clone(), score],
+            &[f32_port("maskmem", &[Is(k), Is(dims.mem), Is(g), Is(g)])],
+        )?;
+        let prompt_graph = load("prompt", &[vision, hr0, hr1, mask], &[ptr])?;
+        let describe = format!(
+            "sam2 ({}, {} objects, {s}x{s} input, {} conditioning frames, {} memory frames, {} pointers)",
+            model_dir.display(),
+            k,
+            set.frames.len(),
+            inference.num_maskmem,
+            inference.max_obj_ptrs
+        );
+        let mut me = Self {
+            names: set.names().to_vec(),
+            dims,
+            inference,
+            prep: Preprocess::new(&manifest),
+            side: s,
+            grid: g,
+            encode_image,
+            memory_attention,
+            decode,
+            encode_memory,
+            prompt_graph,
+            conditioning: Vec::new(),
+            recent: VecDeque::new(),
+            next_index: 0,
+            describe,
+        };
+        for a in &set.frames {
+            me.prompt(&a.frame, &a.mask)?;
+        }
+        me.reset_state();
+        Ok(me)
+    }
+
+    fn k(&self) -> usize {
+        self.names.len()
+    }
+
+    fn encode(&mut self, frame: &Frame) -> Result<ImageFeatures, OnnxError> {
+        let (s, g, c) = (self.side, self.grid, self.dims.embed);
+        let image = self.prep.image(frame);
+        let out = self.encode_image.run(
+            vec![("image", onnx::view(&[1, 3, s, s], &image)?)],
+            &[
+                ("vision_feat", &[1, c, g, g]),
+                ("high_res_0", &[1, 32, 4 * g, 4 * g]),
+                ("high_res_1", &[1, 64, 2 * g, 2 * g]),
+            ],
+        )?;
+        let [vision, high_res_0, high_res_1]: [Vec<f32>; 3] =
+            out.try_into().expect("three outputs");
+        Ok(ImageFeatures {
+            vision,
+            high_res_0,
+            high_res_1,
+        })
+    }
+
+    fn memorise(
+        &mut self,
+        feats: &ImageFeatures,
+        mask: &[f32],
+        score: &[f32],
+    ) -> Result<Vec<f32>, OnnxError> {
+        let (s, g, k) = (self.side, self.grid, self.k());
+        let mem = self.dims.mem;
+        let out = self.encode_memory.run(
+            vec![
+                (
+                    "vision_feat",
+                    onnx::view(&[1, self.dims.embed, g, g], &feats.vision)?,
+                ),
+                ("mask", onnx::view(&[k, s, s], mask)?),
+                ("object_score", onnx::view(&[k], score)?),
+            ],
+            &[("maskmem", &[k, mem, g, g])],
+        )?;
+        Ok(out.into_iter().next().unwrap_or_default())
+    }
+
+    /// One annotation frame: a conditioning frame with given masks.
+    fn prompt(&mut self, frame: &Frame, mask: &super::Mask) -> Result<(), OnnxError> {
+        let (s, g, k) = (self.side, self.grid, self.k());
+        let feats = self.encode(frame)?;
+        let masks = self.prep.masks(mask, k);
+        let pd = self.dims.pointer;
+        let out = self.prompt_graph.run(
+            vec![
+                (
+                    "vision_feat",
+                    onnx::view(&[1, self.dims.embed, g, g], &feats.vision)?,
+                ),
+                (
+                    "high_res_0",
+                    onnx::view(&[1, 32, 4 * g, 4 * g], &feats.high_res_0)?,
+                ),
+                (
+                    "high_res_1",
+                    onnx::view(&[1, 64, 2 * g, 2 * g], &feats.high_res_1)?,
+                ),
+                ("mask", onnx::view(&[k, s, s], &masks)?),
+            ],
+            &[("obj_ptr", &[k, pd])],
+        )?;
+        let ptr = out.into_iter().next().unwrap_or_default();
+        let score: Vec<f32> = (0..k)
+            .map(|o| {
+                if masks[o * s * s..(o + 1) * s * s].iter().any(|&v| v > 0.0) {
+                    10.0
+                } else {
+                    -10.0
+                }
+            })
+            .collect();
+        let maskmem = self.memorise(&feats, &masks, &score)?;
+        self.conditioning.push(Memory {
+            maskmem,
+            ptr,
+            index: self.conditioning.len() as i64,
+        });
+        Ok(())
+    }
+
+    fn reset_state(&mut self) {
+        self.recent.clear();
+        self.next_index = self.conditioning.len() as i64;
+    }
+
+    fn step(&mut self, frame: &Frame) -> Result<ObjectFrame, OnnxError> {
+        let (s, g, k) = (self.side, self.grid, self.k());
+        let (cm, pd, c) = (self.dims.mem, self.dims.pointer, self.dims.embed);
+        let index = self.next_index;
+        self.next_index += 1;
+        let feats = self.encode(frame)?;
+
+        // Memory frames: every conditioning frame, then the recent frames 1..num_maskmem-1
+        // steps back; pointers: every conditioning frame, then recent frames
+        // 1..max_obj_ptrs-1 steps back.
+        let cond_tpos = self.inference.num_maskmem as i64 - 1;
+        let mut mem_frames: Vec<(&Memory, i64)> =
+            self.conditioning.iter().map(|m| (m, cond_tpos)).collect();
+        let mut ptr_frames: Vec<(&Memory, i64)> = self
+            .conditioning
+            .iter()
+            .map(|m| (m, index - m.index))
+            .collect();
+        for m in self.recent.iter().rev() {
+            let back = index - m.index;
+            if back >= 1 && back < self.inference.num_maskmem as i64 {
+                mem_frames.push((m, back - 1));
+            }
+            if back >= 1 && back < self.inference.max_obj_ptrs as i64 {
+                ptr_frames.push((m, back));
+            }
+        }
+        let (nm, np) = (mem_frames.len(), ptr_frames.len());
+        let per_mem = cm * g * g;
+        let mut memory = vec![0.0f32; k * nm * per_mem];
+        for o in 0..k {
+            for (j, (m, _)) in mem_frames.iter().enumerate() {
+                memory[(o * nm + j) * per_mem..(o * nm + j + 1) * per_mem]
+                    .copy_from_slice(&m.maskmem[o * per_mem..(o + 1) * per_mem]);
+            }
+        }
+        let tpos: Vec<i64> = mem_frames.iter().map(|&(_, t)| t).collect();
+        let mut ptrs = vec![0.0f32; k * np * pd];
+        for o in 0..k {
+            for (j, (m, _)) in ptr_frames.iter().enumerate() {
+                ptrs[(o * np + j) * pd..(o * np + j + 1) * pd]
+                    .copy_from_slice(&m.ptr[o * pd..(o + 1) * pd]);
+            }
+        }
+        let offsets: Vec<i64> = ptr_frames.iter().map(|&(_, t)| t).collect();
+
+        let out = self.memory_attention.run(
+            vec![
+                ("vision_feat", onnx::view(&[1, c, g, g], &feats.vision)?),
+                ("memory", onnx::view(&[k, nm, cm, g, g], &memory)?),
+                ("memory_tpos", onnx::view_i64(&[nm], &tpos)?),
+                ("obj_ptrs", onnx::view(&[k, np, pd], &ptrs)?),
+                ("ptr_offsets", onnx::view_i64(&[np], &offsets)?),
+            ],
+            &[("fused_feat", &[k, c, g, g])],
+        )?;
+        let fused = out.into_iter().next().unwrap_or_default();
+
+        let out = self.decode.run(
+            vec![
+                ("fused_feat", onnx::view(&[k, c, g, g], &fused)?),
+                (
+                    "high_res_0",
+                    onnx::view(&[1, 32, 4 * g, 4 * g], &feats.high_res_0)?,
+                ),
+                (
+                    "high_res_1",
+                    onnx::view(&[1, 64, 2 * g, 2 * g], &feats.high_res_1)?,
+                ),
+            ],
+            &[
+                ("mask_logits", &[k, 4 * g, 4 * g]),
+                ("obj_ptr", &[k, pd]),
+                ("object_score", &[k]),
+            ],
+        )?;
+        let [logits, ptr, score]: [Vec<f32>; 3] = out.try_into().expect("three outputs");
+
+        let low = 16 * g * g;
+        let mut mask = vec![0.0f32; k * s * s];
+        for o in 0..k {
+            onnx::bilinear(
+                &logits[o * low..(o + 1) * low],
+                4 * g,
+                4 * g,
+                s,
+                s,
+                &mut mask[o * s * s..(o + 1) * s * s],
+            );
+        }
+        // Class maps for the overlay (background logit 0: an object owns a pixel where its
+        // logit is positive and highest), taken before the sigmoid for memory.
+        let mut classes = vec![0.0f32; (k + 1) * s * s];
+        classes[s * s..].copy_from_slice(&mask);
+        for v in &mut mask {
+            *v = onnx::sigmoid(*v);
+        }
+        let maskmem = self.memorise(&feats, &mask, &score)?;
+        self.recent.push_back(Memory {
+            maskmem,
+            ptr: ptr.clone(),
+            index,
+        });
+        while self.recent.len() >= self.inference.max_obj_ptrs.max(self.inference.num_maskmem) {
+            self.recent.pop_front();
+        }
+
+        let mut objs = ObjectFrame::new(k, pd);
+        for o in 0..k {
+            if score[o] > 0.0 {
+                objs.present[o] = true;
+                objs.features[o * pd..(o + 1) * pd].copy_from_slice(&ptr[o * pd..(o + 1) * pd]);
+            }
+        }
+        objs.set_mask(
+            self.prep
+                .id_mask(&classes, k + 1, frame.width, frame.height),
+        );
+        Ok(objs)
+    }
+}
+
+impl ObjectExtractor for Sam2Extractor {
+    fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    fn feature_dim(&self) -> usize {
+        self.dims.pointer
+    }
+
+    fn reset(&mut self) {
+        self.reset_state();
+    }
+
+    fn extract(&mut self, frame: &Frame) -> Result<ObjectFrame, ExtractError> {
+        Ok(self.step(frame)?)
+    }
+
+    fn describe(&self) -> String {
+        self.describe.clone()
+    }
+
+    fn take_timings(&mut self) -> Vec<(String, std::time::Duration, u64)> {
+        [
+            &mut self.encode_image,
+            &mut self.memory_attention,
+            &mut self.decode,
+            &mut self.encode_memory,
+            &mut self.prompt_graph,
+        ]
+        .into_iter()
+        .map(Graph::take_timing)
+        .collect()
+    }
+}
