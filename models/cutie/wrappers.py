@@ -14,6 +14,7 @@ from contextlib import contextmanager
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 
 def add_cutie_to_path(src):
@@ -150,13 +151,26 @@ class EncodeImage(nn.Module):
 
 
 class EncodeMask(nn.Module):
+    """CUTIE.encode_mask with the mask encoder's body written out: upstream loops over object
+    chunks with a Python range over K, which would freeze K in the exported graph."""
+
     def __init__(self, net):
         super().__init__()
         self.net = net
 
     def forward(self, image, pix_feat, sensory, masks):
-        value, sensory_out, summary, _ = self.net.encode_mask(
-            image, pix_feat, sensory.unsqueeze(0), masks.unsqueeze(0), deep_update=True)
+        net, enc = self.net, self.net.mask_encoder
+        x = (image - net.pixel_mean) / net.pixel_std
+        m = masks.unsqueeze(0)  # [1, K, H, W]
+        g = enc.distributor(x, torch.stack([m, net._get_others(m)], dim=2))  # [1, K, 5, H, W]
+        k = g.shape[1]
+        g = g.flatten(0, 1)
+        g = enc.relu(enc.maxpool(enc.bn1(enc.conv1(g))))
+        g = enc.layer3(enc.layer2(enc.layer1(g)))
+        g = g.view(1, k, *g.shape[1:])
+        value = enc.fuser(pix_feat, g)
+        sensory_out = enc.sensory_update(value, sensory.unsqueeze(0))
+        summary, _ = net.object_summarizer(m, value)
         return value[0], sensory_out[0], summary[0]
 
 
@@ -211,22 +225,39 @@ class Readout(nn.Module):
         affinity = torch.zeros_like(sim).scatter(1, indices, weights)
         k, cv = mem_value.shape[:2]
         visual = torch.matmul(mem_value.reshape(1, k * cv, n), affinity).reshape(1, k, cv, h, w)
-        pixel = self.net.pixel_fusion(pix_feat, visual, sensory.unsqueeze(0),
-                                      last_mask.unsqueeze(0))
+        pixel = self.fuse(pix_feat, visual, sensory.unsqueeze(0), last_mask.unsqueeze(0))
         pixel, query, aux = self.transformer(pixel, obj_memory)
         fg_pixels = foreground(aux).flatten(2).sum(-1).to(torch.float32)[0]
         return pixel[0], query, fg_pixels
 
+    def fuse(self, pix_feat, visual, sensory, last_mask):
+        """CUTIE.pixel_fusion and PixelFeatureFuser.forward without the chunk loop over K."""
+        net, fuser = self.net, self.net.pixel_fuser
+        h, w = visual.shape[-2:]
+        last = F.interpolate(last_mask, size=(h, w), mode="area")
+        last = torch.stack([last, net._get_others(last)], dim=2)
+        p16 = visual + fuser.sensory_compress(torch.cat([sensory, last], 2))
+        return fuser.fuser(pix_feat, p16)
+
 
 class Decode(nn.Module):
+    """MaskDecoder.forward (with its sensory update) without the chunk loop over K."""
+
     def __init__(self, net):
         super().__init__()
         self.net = net
 
     def forward(self, f8, f4, readout, sensory):
-        sensory_out, logits = self.net.mask_decoder(
-            (None, f8, f4), readout.unsqueeze(0), sensory.unsqueeze(0), update_sensory=True)
-        return logits[0], sensory_out[0]
+        dec = self.net.mask_decoder
+        f8, f4 = dec.decoder_feat_proc((f8, f4))
+        p16 = readout.unsqueeze(0)  # [1, K, C, h, w]
+        k = p16.shape[1]
+        p8 = dec.up_16_8(p16, f8)
+        p4 = dec.up_8_4(p8, f4)
+        logits = dec.pred(F.relu(p4.flatten(0, 1)))  # [K, 1, 4h, 4w]
+        p4 = torch.cat([p4, logits.view(1, k, 1, *logits.shape[-2:])], 2)
+        sensory_out = dec.sensory_update([p16, p8, p4], sensory.unsqueeze(0))
+        return logits[:, 0], sensory_out[0]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -203,6 +203,9 @@ pub fn annotation_overlay(frame: &Frame, mask: &Mask, names: &[String]) -> Frame
 pub fn tracking_overlay(frame: &Frame, objects: &ObjectFrame, names: &[String]) -> Frame {
     const S: usize = 2;
     let mut out = scale(frame, S);
+    if let Some(mask) = &objects.mask {
+        tint(&mut out, mask, S);
+    }
     for (k, name) in names.iter().enumerate() {
         if let Some(b) = objects.boxes[k] {
             let c = palette_color((k + 1) as u8);
@@ -213,6 +216,28 @@ pub fn tracking_overlay(frame: &Frame, objects: &ObjectFrame, names: &[String]) 
         }
     }
     out
+}
+
+/// Blends each object pixel of `mask` (at the frame's resolution) with its object's colour in
+/// an image scaled by `s`.
+fn tint(out: &mut Frame, mask: &super::Mask, s: usize) {
+    for y in 0..out.height {
+        for x in 0..out.width {
+            let (mx, my) = (x / s, y / s);
+            if mx >= mask.width || my >= mask.height {
+                continue;
+            }
+            let id = mask.get(mx, my);
+            if id == 0 {
+                continue;
+            }
+            let c = palette_color(id);
+            let i = (y * out.width + x) * 3;
+            for (v, &c) in out.data[i..i + 3].iter_mut().zip(&c) {
+                *v = ((*v as u16 + c as u16) / 2) as u8;
+            }
+        }
+    }
 }
 
 /// `a` and `b` side by side with a 4-pixel grey gap, top-aligned.
