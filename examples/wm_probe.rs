@@ -39,7 +39,12 @@ fn main() -> anyhow::Result<()> {
         meta.world_model.clone()
     } else {
         let w = &meta.world_model;
-        settings::world_model_config(&config, w.num_actions, w.obj_dim)
+        let space = if w.multi_binary {
+            octorm::env::ActionSpace::MultiBinary(w.num_actions)
+        } else {
+            octorm::env::ActionSpace::Discrete(w.num_actions)
+        };
+        settings::world_model_config(&config, space, w.obj_dim)
     };
     if let Some(lr) = args.get(2) {
         wm_cfg.lr = lr.parse()?;

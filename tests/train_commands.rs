@@ -371,3 +371,31 @@ fn train_and_eval_with_the_cutie_fixture() {
     assert!(m.iter().any(|v| v["kind"] == "train"), "no train lines");
     ok(&eval_one(&run_dir));
 }
+
+/// Multi-binary actions end to end: the toy game with two held keys trains (the world model
+/// reads key bitmasks as multi-hot vectors, the actor has a Bernoulli head per key) and eval
+/// plays key states.
+#[test]
+fn train_and_eval_with_multi_binary_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let rd = run_dir.to_str().unwrap();
+    let mut args = train_args(rd, "train.total_steps=150");
+    args.extend_from_slice(&["--set", "env.catch.keys=true"]);
+    let run = octorm(&args);
+    ok(&run);
+    let m = metrics(&run_dir);
+    let train = m
+        .iter()
+        .find(|v| v["kind"] == "train")
+        .expect("a train line");
+    // Two Bernoulli keys: entropy is at most 2 ln 2, above one key's ln 2 while both are open.
+    let entropy = train["actor/entropy"].as_f64().unwrap();
+    assert!(
+        entropy > 0.7 && entropy <= 2.0 * 2f64.ln() + 1e-6,
+        "{entropy}"
+    );
+    let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(config.contains("keys = true"), "{config}");
+    ok(&eval_one(&run_dir));
+}

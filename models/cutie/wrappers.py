@@ -123,6 +123,18 @@ def foreground(aux_logits):
     return q[:, 1:] >= q.max(dim=1, keepdim=True)[0]
 
 
+def near_ties(aux_logits, eps=1e-3):
+    """Per object, the pixels whose foreground decision is within eps of flipping: [B, K]. A
+    count of foreground pixels may differ between two float implementations by at most this."""
+    q = prob_logits(torch.sigmoid(aux_logits), dim=1)
+    k = q.shape[1] - 1
+    ties = []
+    for i in range(k):
+        others = torch.cat([q[:, :i + 1], q[:, i + 2:]], 1).max(dim=1)[0]
+        ties.append(((q[:, i + 1] - others).abs() < eps).flatten(1).sum(-1))
+    return torch.stack(ties, 1).to(torch.float32)
+
+
 def guidance_mask(fg, num_heads, num_queries):
     """The object transformer's attention mask from a foreground map, True = blocked:
     [B*K*heads, Q, hw]. The first Q/2 queries may look only at the object, the rest only at
@@ -215,6 +227,13 @@ class Readout(nn.Module):
 
     def forward(self, key, selection, mem_key, mem_shrinkage, mem_value, pix_feat, sensory,
                 last_mask, obj_memory):
+        pixel, query, aux = self.features(key, selection, mem_key, mem_shrinkage, mem_value,
+                                          pix_feat, sensory, last_mask, obj_memory)
+        fg_pixels = foreground(aux).flatten(2).sum(-1).to(torch.float32)[0]
+        return pixel[0], query, fg_pixels
+
+    def features(self, key, selection, mem_key, mem_shrinkage, mem_value, pix_feat, sensory,
+                 last_mask, obj_memory):
         h, w = key.shape[-2:]
         sim = self.similarity(mem_key.unsqueeze(0), mem_shrinkage.unsqueeze(0),
                               key.flatten(2), selection.flatten(2))  # [1, N, hw]
@@ -226,9 +245,7 @@ class Readout(nn.Module):
         k, cv = mem_value.shape[:2]
         visual = torch.matmul(mem_value.reshape(1, k * cv, n), affinity).reshape(1, k, cv, h, w)
         pixel = self.fuse(pix_feat, visual, sensory.unsqueeze(0), last_mask.unsqueeze(0))
-        pixel, query, aux = self.transformer(pixel, obj_memory)
-        fg_pixels = foreground(aux).flatten(2).sum(-1).to(torch.float32)[0]
-        return pixel[0], query, fg_pixels
+        return self.transformer(pixel, obj_memory)
 
     def fuse(self, pix_feat, visual, sensory, last_mask):
         """CUTIE.pixel_fusion and PixelFeatureFuser.forward without the chunk loop over K."""
@@ -284,6 +301,9 @@ class TransformerTap:
     def _aux(self, module, args, output):
         self.aux = output.squeeze(2).detach()
 
+    def near_ties(self):
+        return near_ties(self.aux)
+
     def fg_pixels(self):
         return foreground(self.aux).flatten(2).sum(-1).to(torch.float32)
 
@@ -311,4 +331,5 @@ def upstream_readout(net, feed, top_k=30):
         out, _ = net.readout_query(pixel, feed["obj_memory"][None, :, None])
     finally:
         tap.remove()
-    return {"readout": out[0], "query": tap.query, "fg_pixels": tap.fg_pixels()[0]}
+    return {"readout": out[0], "query": tap.query, "fg_pixels": tap.fg_pixels()[0],
+            "fg_ties": tap.near_ties()[0]}

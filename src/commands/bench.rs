@@ -29,8 +29,8 @@ pub fn world_model(args: WorldModelBenchArgs) -> anyhow::Result<ExitCode> {
 /// Collects `warmup + frames` random-policy frames first, so only `extract` is timed; the
 /// extractor runs them as one episode (reset once, as at an episode start).
 pub fn extractor(args: ExtractorBenchArgs) -> anyhow::Result<ExitCode> {
-    use crate::env::{self, Action, ActionSpace};
-    use rand::{Rng, SeedableRng};
+    use crate::env;
+    use rand::SeedableRng;
     let loaded = crate::config::load(&args.config.config, &args.config.overrides)?;
     let cfg = &loaded.config;
     let mut extractor = crate::objects::build(&cfg.objects)
@@ -40,12 +40,7 @@ pub fn extractor(args: ExtractorBenchArgs) -> anyhow::Result<ExitCode> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let mut frames = vec![env.reset(Some(args.seed))?.frame];
     while frames.len() < args.warmup + args.frames {
-        let action = match env.action_space() {
-            ActionSpace::Discrete(n) => Action::Discrete(rng.random_range(0..n)),
-            ActionSpace::MultiBinary(n) => {
-                Action::MultiBinary(rng.random::<u64>() & ((1 << n) - 1))
-            }
-        };
+        let action = env.action_space().random(&mut rng);
         let step = env.step(&action)?;
         frames.push(step.observation.frame);
         if step.terminated || step.truncated {

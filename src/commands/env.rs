@@ -3,10 +3,10 @@
 
 use crate::cli::EnvArgs;
 use crate::config;
-use crate::env::{self, Action, ActionSpace, AreaResize, Frame};
+use crate::env::{self, ActionSpace, AreaResize, Frame};
 use crate::video::GifWriter;
 use anyhow::Context;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sha2::{Digest, Sha256};
 use std::process::ExitCode;
@@ -60,12 +60,7 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
 
     let (mut episodes, mut ep_return, mut returns, mut lives_lost) = (0u64, 0f64, Vec::new(), 0u64);
     for _ in 0..args.steps {
-        let action = match space {
-            ActionSpace::Discrete(n) => Action::Discrete(rng.random_range(0..n)),
-            ActionSpace::MultiBinary(n) => {
-                Action::MultiBinary(rng.random::<u64>() & ((1 << n) - 1))
-            }
-        };
+        let action = space.random(&mut rng);
         let t = Instant::now();
         let step = env.step(&action)?;
         frame = step.observation.frame;

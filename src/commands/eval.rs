@@ -3,7 +3,7 @@
 use crate::agent::Agent;
 use crate::cli::EvalArgs;
 use crate::config::{self, EnvKind};
-use crate::env::{self, Action};
+use crate::env;
 use crate::model::WorldModel;
 use crate::objects::draw;
 use crate::train::{Actor, Perception, checkpoint, single_observation};
@@ -93,7 +93,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
                 actor.act(&wm, &agent, obs, &mut rng, greedy)
             };
             actor.record(latents, action as i64);
-            let step = env.step(&Action::Discrete(action as usize))?;
+            let step = env.step(&env.action_space().action(action))?;
             ret += f64::from(step.reward);
             len += 1;
             frame = step.observation.frame;

@@ -5,11 +5,11 @@
 
 use crate::cli::ExtractArgs;
 use crate::config;
-use crate::env::{self, Action, ActionSpace, Env, Frame};
+use crate::env::{self, Env, Frame};
 use crate::objects::{self, annotation, draw};
 use crate::video::GifWriter;
 use anyhow::{Context, bail};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::io::Write;
 use std::path::PathBuf;
@@ -50,12 +50,7 @@ impl Source {
                     return Ok(None);
                 }
                 *done += 1;
-                let action = match env.action_space() {
-                    ActionSpace::Discrete(n) => Action::Discrete(rng.random_range(0..n)),
-                    ActionSpace::MultiBinary(n) => {
-                        Action::MultiBinary(rng.random::<u64>() & ((1 << n) - 1))
-                    }
-                };
+                let action = env.action_space().random(&mut *rng);
                 let step = env.step(&action)?;
                 if step.terminated || step.truncated {
                     return Ok(Some((env.reset(None)?.frame, true)));

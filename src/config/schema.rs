@@ -93,6 +93,9 @@ pub struct CatchSection {
     pub balls: u32,
     /// Draw the moving striped background (off: plain black).
     pub background: bool,
+    /// Two held keys, LEFT and RIGHT (`MultiBinary(2)`; both or neither stay), instead of three
+    /// discrete actions: the toy check of multi-binary actions (Hollow Knight's kind).
+    pub keys: bool,
 }
 
 impl Default for CatchSection {
@@ -108,6 +111,7 @@ impl Default for CatchSection {
             max_drift: 2,
             balls: 10,
             background: true,
+            keys: false,
         }
     }
 }

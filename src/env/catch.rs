@@ -118,11 +118,19 @@ impl CatchEnv {
 
 impl Env for CatchEnv {
     fn action_space(&self) -> ActionSpace {
-        ActionSpace::Discrete(3)
+        if self.cfg.keys {
+            ActionSpace::MultiBinary(2)
+        } else {
+            ActionSpace::Discrete(3)
+        }
     }
 
     fn action_names(&self) -> Vec<String> {
-        vec!["NOOP".into(), "LEFT".into(), "RIGHT".into()]
+        if self.cfg.keys {
+            vec!["LEFT".into(), "RIGHT".into()]
+        } else {
+            vec!["NOOP".into(), "LEFT".into(), "RIGHT".into()]
+        }
     }
 
     fn frame_size(&self) -> (usize, usize) {
@@ -147,10 +155,17 @@ impl Env for CatchEnv {
         if !self.started {
             return Err(EnvError::NotReset);
         }
+        let speed = self.cfg.paddle_speed as i32;
         let dx = match *action {
-            Action::Discrete(0) => 0,
-            Action::Discrete(1) => -(self.cfg.paddle_speed as i32),
-            Action::Discrete(2) => self.cfg.paddle_speed as i32,
+            Action::Discrete(0) if !self.cfg.keys => 0,
+            Action::Discrete(1) if !self.cfg.keys => -speed,
+            Action::Discrete(2) if !self.cfg.keys => speed,
+            // Bit 0 holds LEFT, bit 1 RIGHT; both cancel.
+            Action::MultiBinary(m) if self.cfg.keys && m < 4 => match m {
+                1 => -speed,
+                2 => speed,
+                _ => 0,
+            },
             _ => {
                 return Err(EnvError::InvalidAction {
                     action: action.clone(),

@@ -27,6 +27,28 @@ impl ActionSpace {
             ActionSpace::Discrete(n) | ActionSpace::MultiBinary(n) => n,
         }
     }
+
+    /// The action an agent's code means: an action index (Discrete) or a key bitmask
+    /// (MultiBinary), as replay and the world model store it.
+    pub fn action(&self, code: u64) -> Action {
+        match *self {
+            ActionSpace::Discrete(_) => Action::Discrete(code as usize),
+            ActionSpace::MultiBinary(_) => Action::MultiBinary(code),
+        }
+    }
+
+    /// A uniformly random action code: an index, or each key on with probability 1/2.
+    pub fn random_code(&self, rng: &mut impl rand::Rng) -> u64 {
+        match *self {
+            ActionSpace::Discrete(n) => rng.random_range(0..n) as u64,
+            ActionSpace::MultiBinary(n) => rng.random::<u64>() & ((1u64 << n) - 1),
+        }
+    }
+
+    /// [`random_code`](Self::random_code) as an action.
+    pub fn random(&self, rng: &mut impl rand::Rng) -> Action {
+        self.action(self.random_code(rng))
+    }
 }
 
 /// One action, matching the environment's [`ActionSpace`].

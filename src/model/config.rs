@@ -77,8 +77,12 @@ pub struct WorldModelConfig {
     pub num_objects: usize,
     /// Size of one object feature (2048 for Cutie, 256 for SAM2).
     pub obj_dim: usize,
-    /// Size of the discrete action set; actions are one-hot encoded inside the model.
+    /// Size of the discrete action set, or the number of keys when `multi_binary`; actions
+    /// are one-hot (or multi-hot) encoded inside the model.
     pub num_actions: usize,
+    /// Actions are bitmasks of `num_actions` held keys (Hollow Knight), fed to every token as
+    /// a multi-hot vector, as the OC-STORM reference does; otherwise action indices, one-hot.
+    pub multi_binary: bool,
 
     /// Hidden width of the object encoder and decoder MLPs.
     pub obj_hidden: usize,
@@ -147,6 +151,7 @@ impl Default for WorldModelConfig {
             num_objects: 2,
             obj_dim: 2048,
             num_actions: 18,
+            multi_binary: false,
             obj_hidden: 1024,
             obj_embed: 256,
             obj_categoricals: 16,

@@ -4,7 +4,7 @@
 
 use burn::module::Module;
 use burn::tensor::activation::sigmoid;
-use burn::tensor::{Device, Int, Tensor};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::config::WorldModelConfig;
 use super::error::ModelError;
@@ -374,7 +374,33 @@ impl WorldModel {
         }
     }
 
-    /// Tokens of each step: every latent concatenated with the one-hot action of that step.
+    /// The model's input vector of each action: one-hot of an action index, or multi-hot of
+    /// a key bitmask (`multi_binary`: bit `i` is key `i`).
+    ///
+    /// # Shapes
+    /// - `actions`: `[batch, time]`
+    /// - output: `[batch, time, num_actions]`
+    pub fn action_vectors(&self, actions: Tensor<2, Int>) -> Tensor<3> {
+        let [b, t] = actions.dims();
+        let a = self.config.num_actions;
+        if self.config.multi_binary {
+            let device = actions.device();
+            let powers: Vec<i64> = (0..a).map(|i| 1i64 << i).collect();
+            let powers = Tensor::<2, Int>::from_data(TensorData::new(powers, [1, a]), &device);
+            (actions.reshape([b * t, 1]).expand([b * t, a]) / powers)
+                .remainder_scalar(2)
+                .float()
+                .reshape([b, t, a])
+        } else {
+            actions
+                .reshape([b * t])
+                .one_hot::<2>(a)
+                .float()
+                .reshape([b, t, a])
+        }
+    }
+
+    /// Tokens of each step: every latent concatenated with the action vector of that step.
     ///
     /// # Shapes
     /// - `actions`: `[batch, time]`
@@ -382,11 +408,7 @@ impl WorldModel {
     pub fn tokens(&self, latents: &Latents, actions: Tensor<2, Int>) -> Tensor<4> {
         let [b, t] = actions.dims();
         let a = self.config.num_actions;
-        let onehot: Tensor<3> = actions
-            .reshape([b * t])
-            .one_hot::<2>(a)
-            .float()
-            .reshape([b, t, a]);
+        let onehot = self.action_vectors(actions);
         let mut tokens = Vec::with_capacity(2);
         if let (Some(stem), Some(z)) = (&self.object_stem, &latents.objects) {
             let [zb, zt, k, _] = z.dims();
@@ -1065,5 +1087,38 @@ pub(crate) mod tests {
             "no gradient for {:?}",
             check.missing
         );
+    }
+
+    #[test]
+    fn multi_binary_actions_become_multi_hot_key_vectors() {
+        let device = Device::flex();
+        let cfg = WorldModelConfig {
+            num_actions: 3,
+            multi_binary: true,
+            ..tiny_config(ModuleSelection::Visual)
+        };
+        let wm = cfg.init(&device);
+        // Masks 0, 1 (key 0), 6 (keys 1 and 2), 7 (all).
+        let a = Tensor::<2, Int>::from_data(TensorData::new(vec![0i64, 1, 6, 7], [2, 2]), &device);
+        let v: Vec<f32> = wm
+            .action_vectors(a)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert_eq!(v, [0., 0., 0., 1., 0., 0., 0., 1., 1., 1., 1., 1.]);
+        // Without multi_binary the same codes are indices, one-hot.
+        let cfg = WorldModelConfig {
+            multi_binary: false,
+            num_actions: 8,
+            ..cfg
+        };
+        let wm = cfg.init(&device);
+        let a = Tensor::<2, Int>::from_data(TensorData::new(vec![6i64], [1, 1]), &device);
+        let v: Vec<f32> = wm
+            .action_vectors(a)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert_eq!(v, [0., 0., 0., 0., 0., 0., 1., 0.]);
     }
 }

@@ -9,7 +9,7 @@ pub mod settings;
 use crate::agent::policy::PolicyKind;
 use crate::agent::{Agent, AgentConfig, Trajectories};
 use crate::config::Config;
-use crate::env::{self, Action, ActionSpace, AreaResize, Env, Frame};
+use crate::env::{self, ActionSpace, AreaResize, Env, Frame};
 use crate::model::{
     Latents, Observation, RewardProbe, WorldModel, WorldModelBatch, WorldModelConfig,
     WorldModelOptimizer,
@@ -285,9 +285,23 @@ pub fn imagine(
     let (mut acts, mut rewards, mut conts) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..horizon {
         let logits = actor.forward(features.last().expect("one state").clone());
-        let a = policy.sample(logits).reshape([n]);
-        let step = wm.imagine_step(&mut state, a.clone());
-        acts.push(a.reshape([n, 1]));
+        // The actor-critic takes the sampled keys as 0/1 values; the world model their bitmask.
+        let sampled = policy.sample(logits);
+        let a = match policy {
+            PolicyKind::Categorical(_) => sampled.clone().reshape([n]),
+            PolicyKind::MultiBinary(keys) => {
+                let powers: Vec<i64> = (0..keys).map(|i| 1i64 << i).collect();
+                let powers =
+                    Tensor::<2, Int>::from_data(TensorData::new(powers, [1, keys]), device);
+                (sampled.clone() * powers).sum_dim(1).reshape([n])
+            }
+        };
+        let step = wm.imagine_step(&mut state, a);
+        let width = match policy {
+            PolicyKind::Categorical(_) => 1,
+            PolicyKind::MultiBinary(keys) => keys,
+        };
+        acts.push(sampled.reshape([n, width]));
         rewards.push(step.reward.reshape([n, 1]));
         // Binary continuation, as the reference: the step terminates where p > 0.5.
         conts.push(
@@ -320,18 +334,15 @@ pub fn train(
 ) -> anyhow::Result<TrainSummary> {
     let mut env = env::make(&config.env).context("cannot build the environment")?;
     let space = env.action_space();
-    let num_actions = match space {
-        ActionSpace::Discrete(n) => n,
-        ActionSpace::MultiBinary(_) => {
-            bail!(
-                "training with multi-binary action spaces needs a world model over key states, which octorm does not have yet"
-            )
-        }
-    };
+    if let ActionSpace::MultiBinary(keys) = space
+        && keys > 31
+    {
+        bail!("{keys} keys: octorm stores key states as 31-bit masks");
+    }
     let mut perception = Perception::new(config, env.as_ref())?;
     let device = opts.device.clone().autodiff();
 
-    let wm_cfg = settings::world_model_config(config, num_actions, perception.obj_dim);
+    let wm_cfg = settings::world_model_config(config, space, perception.obj_dim);
     wm_cfg.validate().context("invalid world-model settings")?;
     let agent_cfg: AgentConfig = settings::agent_config(config, wm_cfg.feature_dim(), space);
     let replay_cfg = settings::replay_config(config, perception.obj_dim);
@@ -454,15 +465,12 @@ pub fn train(
             // Every episode starts with NOOP (action 0 of the minimal set).
             (0, wm_v.encode(&obs).samples)
         } else if !warm || rng.random::<f64>() < t.epsilon {
-            (
-                rng.random_range(0..num_actions) as u64,
-                wm_v.encode(&obs).samples,
-            )
+            (space.random_code(&mut rng), wm_v.encode(&obs).samples)
         } else {
             actor.act(&wm_v, &agent, obs, &mut rng, false)
         };
         actor.record(latents, action as i64);
-        let step = env.step(&Action::Discrete(action as usize))?;
+        let step = env.step(&space.action(action))?;
         replay.push(Transition {
             frame: &perceived.frame,
             objects: &perceived.objects,

@@ -7,15 +7,16 @@ use crate::env::ActionSpace;
 use crate::model::{LossWeights, WorldModelConfig};
 use crate::replay::{Precision, ReplayConfig};
 
-/// The world model a config describes, for an environment with `num_actions` actions and an
+/// The world model a config describes, for an environment with action space `space` and an
 /// extractor emitting `obj_dim`-sized features.
-pub fn world_model_config(c: &Config, num_actions: usize, obj_dim: usize) -> WorldModelConfig {
+pub fn world_model_config(c: &Config, space: ActionSpace, obj_dim: usize) -> WorldModelConfig {
     let wm = &c.world_model;
     WorldModelConfig {
         modules: wm.modules,
         num_objects: c.objects.names.len().max(1),
         obj_dim: obj_dim.max(1),
-        num_actions,
+        num_actions: space.size(),
+        multi_binary: matches!(space, ActionSpace::MultiBinary(_)),
         obj_hidden: wm.object_hidden,
         obj_embed: wm.object_embed,
         obj_categoricals: wm.object_categoricals,
