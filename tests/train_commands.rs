@@ -399,3 +399,85 @@ fn train_and_eval_with_multi_binary_keys() {
     assert!(config.contains("keys = true"), "{config}");
     ok(&eval_one(&run_dir));
 }
+
+/// Every file of a checkpoint is checked: a flipped byte anywhere (weights, optimiser state,
+/// the replay's index and tail, meta.json itself) is an error naming the file, and the replay
+/// costs what was pushed, not the buffer's capacity.
+#[test]
+fn a_flipped_byte_anywhere_in_a_checkpoint_names_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let rd = run_dir.to_str().unwrap();
+    ok(&octorm(&train_args(rd, "train.total_steps=150")));
+    let ckpt = run_dir.join("checkpoints/step-000000150");
+    let tail = std::fs::metadata(ckpt.join("replay-tail.bin"))
+        .unwrap()
+        .len();
+    // 150 steps of 64x64 frames and two 72-d f16 features, plus a small header.
+    let per_step = 3 * 64 * 64 + 2 * 72 * 2 + 2 + 18;
+    assert!(
+        tail >= 150 * per_step && tail < 150 * per_step + 4096,
+        "{tail}"
+    );
+    let mut names: Vec<String> = std::fs::read_dir(&ckpt)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    for f in [
+        "meta.json",
+        "world_model.safetensors",
+        "agent.safetensors",
+        "world_model_optim.bpk",
+        "agent_optim.bpk",
+        "replay.json",
+        "replay-tail.bin",
+    ] {
+        assert!(names.iter().any(|n| n == f), "{f} missing from {names:?}");
+    }
+    for name in &names {
+        let p = ckpt.join(name);
+        let good = std::fs::read(&p).unwrap();
+        let mut bad = good.clone();
+        // A digit in meta.json (still valid JSON), a byte in the middle elsewhere.
+        let at = if name == "meta.json" {
+            let text = String::from_utf8(good.clone()).unwrap();
+            text.find("\"env_steps\": ").unwrap() + "\"env_steps\": ".len()
+        } else {
+            good.len() / 2
+        };
+        bad[at] = if name == "meta.json" {
+            b'7'
+        } else {
+            bad[at] ^ 0x10
+        };
+        std::fs::write(&p, &bad).unwrap();
+        let run = octorm(&[
+            "train",
+            "--resume",
+            rd,
+            "--set",
+            "train.total_steps=200",
+            "--device",
+            "flex",
+        ]);
+        assert_eq!(run.code, 1, "{name}: {}", run.stderr);
+        assert!(
+            run.stderr.contains(name.as_str()) && run.stderr.contains("damaged"),
+            "{name}: {}",
+            run.stderr
+        );
+        assert!(!run.stderr.contains("panicked"), "{}", run.stderr);
+        std::fs::write(&p, &good).unwrap();
+    }
+    // Restored, it resumes.
+    ok(&octorm(&[
+        "train",
+        "--resume",
+        rd,
+        "--set",
+        "train.total_steps=200",
+        "--device",
+        "flex",
+    ]));
+}

@@ -5,7 +5,14 @@
 //!   configs, the return normaliser and the RNG states;
 //! - `world_model.safetensors`, `agent.safetensors` (actor, critic, slow critic);
 //! - `world_model_optim.bpk`, `agent_optim.bpk` (Adam moments, burnpack);
-//! - `replay.bin` (the replay buffer).
+//! - `replay.json` and `replay-tail.bin`: the replay's index and its open chunk; the complete
+//!   chunks live in the run's `replay/` and are shared by checkpoints
+//!   ([`crate::replay::chunks`]), so a checkpoint costs what is new, not the buffer's capacity.
+//!   (Version-1 checkpoints held the whole buffer in `replay.bin`; they still load.)
+//!
+//! `meta.json` lists every other file with its size and SHA-256 and ends with the SHA-256 of
+//! itself (computed with that value zeroed); loading checks them all, so a flipped byte anywhere
+//! is an error naming the file.
 //!
 //! Writing is atomic: everything goes into a hidden temporary directory that is renamed into
 //! place when complete, then `checkpoints/latest` (the name of the newest checkpoint) is
@@ -15,6 +22,7 @@
 use crate::agent::returns::ReturnNormalizer;
 use crate::agent::{ActorCritic, AgentConfig};
 use crate::model::{WorldModel, WorldModelConfig};
+use crate::replay::chunks::ChunkStore;
 use burn::module::Module;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use rand_chacha::ChaCha8Rng;
@@ -22,7 +30,16 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 pub const FORMAT: &str = "octorm-checkpoint";
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
+/// The oldest version this octorm reads (no file list, the replay in `replay.bin`).
+pub const OLDEST_VERSION: u32 = 1;
+
+/// Size and SHA-256 of one checkpoint file.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileSum {
+    pub bytes: u64,
+    pub sha256: String,
+}
 
 /// The small part of a checkpoint, as JSON.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -40,6 +57,12 @@ pub struct Meta {
     pub rng: ChaCha8Rng,
     /// Steps owed to the train ratio (fractional part carried between env steps).
     pub train_debt: f64,
+    /// Every other file of the checkpoint (set when it is written).
+    #[serde(default)]
+    pub files: std::collections::BTreeMap<String, FileSum>,
+    /// SHA-256 of this file with this value's 64 digits zeroed (set when it is written).
+    #[serde(default)]
+    pub self_sha256: String,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -105,20 +128,40 @@ pub struct Saving<'a> {
     pub agent: &'a ActorCritic,
     pub world_model_optim: &'a burn::optim::ModuleOptimizer,
     pub agent_optim: &'a burn::optim::ModuleOptimizer,
-    pub replay: Option<&'a crate::replay::ReplayBuffer>,
+    /// The replay and the run's chunk store it is persisted into.
+    pub replay: Option<(&'a crate::replay::ReplayBuffer, &'a mut ChunkStore)>,
+}
+
+/// The run's chunk directory for a checkpoint directory `RUN/checkpoints/step-N`.
+pub fn chunks_dir(ckpt: &Path) -> PathBuf {
+    ckpt.parent()
+        .and_then(Path::parent)
+        .unwrap_or(Path::new("."))
+        .join("replay")
+}
+
+const SELF_KEY: &str = "\"self_sha256\": \"";
+
+/// `meta.json`'s bytes with its own checksum's digits zeroed (what that checksum covers), the
+/// digits, and where they start.
+fn zero_self_sum(bytes: &[u8]) -> Option<(Vec<u8>, String, usize)> {
+    let text = std::str::from_utf8(bytes).ok()?;
+    let at = text.rfind(SELF_KEY)? + SELF_KEY.len();
+    let digits = text.get(at..at + 64)?.to_string();
+    let mut zeroed = bytes.to_vec();
+    zeroed[at..at + 64].fill(b'0');
+    Some((zeroed, digits, at))
 }
 
 /// Writes a checkpoint into `checkpoints/step-<N>` atomically and points `latest` at it.
-/// Keeps the newest `keep` checkpoints. Returns the checkpoint's directory.
-pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, CheckpointError> {
+/// Keeps the newest `keep` checkpoints (and the replay chunks they name). Returns the
+/// checkpoint's directory.
+pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, CheckpointError> {
     let name = format!("step-{:09}", s.meta.env_steps);
     let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(write_err(&tmp))?;
 
-    let meta_path = tmp.join("meta.json");
-    let json = serde_json::to_vec_pretty(s.meta).expect("meta serialises");
-    std::fs::write(&meta_path, json).map_err(write_err(&meta_path))?;
     let corrupt = |path: &Path, why: String| CheckpointError::Corrupt {
         path: path.to_path_buf(),
         why,
@@ -142,10 +185,38 @@ pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoi
     s.agent_optim
         .save(&p)
         .map_err(|e| corrupt(&p, e.to_string()))?;
-    if let Some(replay) = s.replay {
-        let p = tmp.join("replay.bin");
-        replay.save(&p).map_err(write_err(&p))?;
+    let mut store = None;
+    if let Some((replay, chunks)) = s.replay {
+        chunks
+            .save(replay, &tmp)
+            .map_err(|e| CheckpointError::Corrupt {
+                path: tmp.join(crate::replay::chunks::INDEX_FILE),
+                why: error_chain(&e),
+            })?;
+        store = Some(chunks);
     }
+    // The file list, then meta.json, which covers itself.
+    let mut meta = s.meta.clone();
+    meta.files.clear();
+    let entries = std::fs::read_dir(&tmp).map_err(read_err(&tmp))?;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let bytes = std::fs::read(e.path()).map_err(read_err(&e.path()))?;
+        meta.files.insert(
+            name,
+            FileSum {
+                bytes: bytes.len() as u64,
+                sha256: sha256_hex(&bytes),
+            },
+        );
+    }
+    meta.self_sha256 = "0".repeat(64);
+    let json = serde_json::to_vec_pretty(&meta).expect("meta serialises");
+    let (mut json, _, at) = zero_self_sum(&json).expect("meta.json has its checksum field");
+    let sum = sha256_hex(&json);
+    json[at..at + 64].copy_from_slice(sum.as_bytes());
+    let meta_path = tmp.join("meta.json");
+    std::fs::write(&meta_path, json).map_err(write_err(&meta_path))?;
     sync_dir(&tmp);
 
     let final_dir = dir.join(&name);
@@ -155,8 +226,61 @@ pub fn save(dir: &Path, s: &Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoi
     std::fs::write(&latest_tmp, &name).map_err(write_err(&latest_tmp))?;
     std::fs::rename(&latest_tmp, dir.join("latest")).map_err(write_err(&dir.join("latest")))?;
     sync_dir(dir);
-    prune(dir, keep);
+    let kept = prune(dir, keep);
+    if let Some(chunks) = store {
+        let indexes: Vec<_> = kept
+            .iter()
+            .filter_map(|ck| crate::replay::chunks::read_index(ck).ok())
+            .collect();
+        chunks.remove_unreferenced(&indexes);
+    }
     Ok(final_dir)
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    crate::replay::chunks::sha256_hex(bytes)
+}
+
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}
+
+/// Checks every file `meta` lists (and `meta.json` itself) against its size and checksum.
+pub fn verify(ckpt: &Path, meta: &Meta) -> Result<(), CheckpointError> {
+    if meta.version < 2 {
+        return Ok(());
+    }
+    let path = ckpt.join("meta.json");
+    let bytes = std::fs::read(&path).map_err(read_err(&path))?;
+    let ok = zero_self_sum(&bytes).is_some_and(|(zeroed, digits, _)| sha256_hex(&zeroed) == digits);
+    if !ok {
+        return Err(CheckpointError::Corrupt {
+            path,
+            why: "its checksum does not match its contents: the file is damaged".into(),
+        });
+    }
+    for (name, sum) in &meta.files {
+        let p = ckpt.join(name);
+        let bytes = std::fs::read(&p).map_err(read_err(&p))?;
+        if bytes.len() as u64 != sum.bytes || sha256_hex(&bytes) != sum.sha256 {
+            return Err(CheckpointError::Corrupt {
+                path: p,
+                why: format!(
+                    "size or checksum differs from meta.json ({} bytes, expected {}): the file is damaged",
+                    bytes.len(),
+                    sum.bytes
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Flushes a directory's entries to disk (a rename is only durable once its directory is).
@@ -173,9 +297,10 @@ fn sync_dir(dir: &Path) {
     }
 }
 
-fn prune(dir: &Path, keep: usize) {
+/// Deletes all but the newest `keep` checkpoints; returns those kept.
+fn prune(dir: &Path, keep: usize) -> Vec<PathBuf> {
     let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
+        return Vec::new();
     };
     let mut steps: Vec<PathBuf> = entries
         .flatten()
@@ -188,9 +313,11 @@ fn prune(dir: &Path, keep: usize) {
         .collect();
     steps.sort();
     let n = steps.len();
-    for old in steps.into_iter().take(n.saturating_sub(keep)) {
+    let kept = steps.split_off(n.saturating_sub(keep));
+    for old in steps {
         let _ = std::fs::remove_dir_all(old);
     }
+    kept
 }
 
 /// Reads and checks `meta.json` of a checkpoint directory.
@@ -209,16 +336,39 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
         });
     }
     let version = value.get("version").and_then(|v| v.as_u64());
-    if version != Some(u64::from(VERSION)) {
+    if !version.is_some_and(|v| (u64::from(OLDEST_VERSION)..=u64::from(VERSION)).contains(&v)) {
         return Err(CheckpointError::Foreign {
             path,
-            why: format!("version {version:?}; this octorm reads version {VERSION}"),
+            why: format!(
+                "version {version:?}; this octorm reads versions {OLDEST_VERSION} to {VERSION}"
+            ),
         });
     }
-    serde_json::from_value(value).map_err(|e| CheckpointError::Corrupt {
+    let meta: Meta = serde_json::from_value(value).map_err(|e| CheckpointError::Corrupt {
         path,
         why: e.to_string(),
-    })
+    })?;
+    verify(ckpt, &meta)?;
+    Ok(meta)
+}
+
+/// The replay of a checkpoint: its chunks and tail (version 2) or `replay.bin` (version 1).
+pub fn load_replay(
+    ckpt: &Path,
+    cfg: crate::replay::ReplayConfig,
+) -> Result<(crate::replay::ReplayBuffer, ChunkStore), CheckpointError> {
+    let dir = chunks_dir(ckpt);
+    if ckpt.join(crate::replay::chunks::INDEX_FILE).is_file() {
+        let (buf, ix) =
+            crate::replay::chunks::load(ckpt, &dir, cfg).map_err(|e| CheckpointError::Corrupt {
+                path: ckpt.to_path_buf(),
+                why: error_chain(&e),
+            })?;
+        return Ok((buf, ChunkStore::new(dir, Some(&ix))));
+    }
+    let p = ckpt.join("replay.bin");
+    let buf = crate::replay::ReplayBuffer::load(&p, cfg).map_err(read_err(&p))?;
+    Ok((buf, ChunkStore::new(dir, None)))
 }
 
 /// Writes a module's weights and running statistics (batch norm) to a safetensors file; the

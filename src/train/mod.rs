@@ -15,6 +15,7 @@ use crate::model::{
     WorldModelOptimizer,
 };
 use crate::objects::{self, ObjectExtractor};
+use crate::replay::chunks::ChunkStore;
 use crate::replay::{Batch, ReplayBuffer, Transition};
 use anyhow::{Context, bail};
 use burn::module::Module;
@@ -349,7 +350,7 @@ pub fn train(
     let t = &config.train;
 
     // Fresh or resumed state.
-    let (run_path, mut wm, mut wm_optim, mut agent, mut replay, mut meta);
+    let (run_path, mut wm, mut wm_optim, mut agent, mut replay, mut chunks, mut meta);
     if let Some(resume) = &opts.resume {
         let ckpt = checkpoint::resolve(resume)?;
         let m = checkpoint::load_meta(&ckpt)?;
@@ -373,10 +374,10 @@ pub fn train(
             &ckpt.join("agent_optim.bpk"),
         )?);
         a.normalizer = m.normalizer.clone();
-        let r = ReplayBuffer::load(&ckpt.join("replay.bin"), replay_cfg.clone())
-            .with_context(|| format!("cannot load {}", ckpt.join("replay.bin").display()))?;
+        let (r, c) = checkpoint::load_replay(&ckpt, replay_cfg.clone())
+            .with_context(|| format!("cannot load the replay of {}", ckpt.display()))?;
         run_path = resume_run_dir(resume, &ckpt);
-        (wm, wm_optim, agent, replay, meta) = (w, o, a, r, m);
+        (wm, wm_optim, agent, replay, chunks, meta) = (w, o, a, r, c, m);
     } else {
         run_path = opts.run_dir.clone().unwrap_or_else(|| {
             config
@@ -388,6 +389,7 @@ pub fn train(
         wm_optim = WorldModelOptimizer::new(&wm_cfg);
         agent = Agent::new(agent_cfg.clone(), &device);
         replay = ReplayBuffer::new(replay_cfg.clone());
+        chunks = ChunkStore::new(run_path.join("replay"), None);
         meta = Meta {
             format: checkpoint::FORMAT.into(),
             version: checkpoint::VERSION,
@@ -400,6 +402,8 @@ pub fn train(
             normalizer: agent.normalizer.clone(),
             rng: ChaCha8Rng::seed_from_u64(t.seed),
             train_debt: 0.0,
+            files: Default::default(),
+            self_sha256: String::new(),
         };
     }
     let mut rd = if opts.resume.is_some() {
@@ -606,7 +610,13 @@ pub fn train(
             meta.rng = rng.clone();
             meta.normalizer = agent.normalizer.clone();
             last_ckpt = Some(save_checkpoint(
-                &rd, &meta, &wm, &wm_optim, &agent, &replay,
+                &rd,
+                &meta,
+                &wm,
+                &wm_optim,
+                &agent,
+                &replay,
+                &mut chunks,
             )?);
         }
         if meta.env_steps % config.logging.log_every.max(1) == 0 || bar.is_some() {
@@ -642,7 +652,7 @@ pub fn train(
     }
     meta.rng = rng.clone();
     meta.normalizer = agent.normalizer.clone();
-    let final_ckpt = save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay)?;
+    let final_ckpt = save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay, &mut chunks)?;
     rd.log(&format!(
         "{} at step {}; checkpoint {}",
         if interrupted {
@@ -680,16 +690,17 @@ fn save_checkpoint(
     wm_optim: &WorldModelOptimizer,
     agent: &Agent,
     replay: &ReplayBuffer,
+    chunks: &mut ChunkStore,
 ) -> anyhow::Result<PathBuf> {
     Ok(checkpoint::save(
         &rd.checkpoints(),
-        &Saving {
+        Saving {
             meta,
             world_model: wm,
             agent: &agent.nets,
             world_model_optim: wm_optim.optimizer(),
             agent_optim: agent.optim.optimizer(),
-            replay: Some(replay),
+            replay: Some((replay, chunks)),
         },
         2,
     )?)

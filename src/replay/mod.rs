@@ -16,6 +16,8 @@
 //! of start positions), the rest starts uniformly anywhere. Like STORM's buffer, a sequence may
 //! run across an episode boundary; the termination flag marks it.
 
+pub mod chunks;
+
 use half::f16;
 use rand::Rng;
 
