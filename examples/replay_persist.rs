@@ -31,7 +31,7 @@ fn push(buf: &mut ReplayBuffer, n: u64) {
         buf.push(Transition {
             frame: &frame,
             objects: &objects,
-            presence: &[true, s % 3 == 0, true],
+            presence: &[true, s.is_multiple_of(3), true],
             action: (s % 6) as u32,
             reward: 0.0,
             terminated: false,
