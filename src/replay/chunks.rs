@@ -436,7 +436,7 @@ pub fn load(
             ),
         ));
     }
-    if ix.len > ix.capacity || ix.len as u64 > ix.pushed {
+    if ix.len > ix.capacity || ix.len as u64 > ix.pushed || ix.chunks.len() > ix.capacity {
         return Err(corrupt(&index_path, "inconsistent counters".into()));
     }
     let mut buf = ReplayBuffer::new(cfg);
@@ -452,6 +452,23 @@ pub fn load(
         .map(|e| (chunks_dir.join(&e.file), e))
         .chain(ix.tail.iter().map(|e| (checkpoint.join(&e.file), e)));
     for (path, entry) in files {
+        // Bounds first: a damaged index must not make the loader allocate or overflow.
+        let end = entry.first_step.checked_add(entry.steps);
+        if entry.steps == 0 || entry.steps > CHUNK_STEPS || end.is_none_or(|e| e > ix.pushed) {
+            return Err(corrupt(
+                &index_path,
+                format!(
+                    "{} claims steps {}+{}, outside the {} pushed (at most {CHUNK_STEPS} a file)",
+                    entry.file, entry.first_step, entry.steps, ix.pushed
+                ),
+            ));
+        }
+        if entry.file.contains(['/', '\\']) || entry.file.starts_with('.') {
+            return Err(corrupt(
+                &index_path,
+                format!("file name `{}` is not a plain name", entry.file),
+            ));
+        }
         if entry.first_step > next || entry.first_step + entry.steps < next {
             return Err(corrupt(
                 &index_path,
