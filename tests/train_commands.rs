@@ -481,3 +481,95 @@ fn a_flipped_byte_anywhere_in_a_checkpoint_names_the_file() {
         "flex",
     ]));
 }
+
+/// Killed with SIGKILL at 10 random moments and resumed each time, a tiny run finishes; after
+/// every kill each checkpoint on disk loads (files verified) and its replay holds every step up
+/// to it.
+#[test]
+fn sigkill_at_random_moments_loses_nothing_checkpointed() {
+    use octorm::replay::ReplayConfig;
+    use octorm::replay::chunks;
+    use octorm::train::checkpoint;
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let rd = run_dir.to_str().unwrap();
+    let ckpts = run_dir.join("checkpoints");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let total = "train.total_steps=600";
+    let check_all = || {
+        let Ok(entries) = std::fs::read_dir(&ckpts) else {
+            return 0;
+        };
+        let mut n = 0;
+        for e in entries.flatten() {
+            let p = e.path();
+            if !p
+                .file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("step-")
+            {
+                continue;
+            }
+            let meta = checkpoint::load_meta(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            let ix = chunks::read_index(&p).unwrap();
+            let cfg = ReplayConfig {
+                capacity: ix.capacity,
+                image_size: ix.image_size,
+                num_objects: ix.num_objects,
+                obj_dim: ix.obj_dim,
+                precision: ix.precision,
+                recency_fraction: 0.5,
+                recency_base: 1.25,
+            };
+            let (buf, _) = chunks::load(&p, &checkpoint::chunks_dir(&p), cfg)
+                .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!(buf.total_pushed(), meta.env_steps, "{}", p.display());
+            assert_eq!(buf.len() as u64, meta.env_steps.min(ix.capacity as u64));
+            n += 1;
+        }
+        n
+    };
+    for kill in 0..10 {
+        let resume = ckpts.join("latest").is_file();
+        if !resume {
+            // Killed before its first checkpoint: nothing to resume, start again.
+            let _ = std::fs::remove_dir_all(&run_dir);
+        }
+        let mut args: Vec<&str> = if resume {
+            vec!["train", "--resume", rd, "--device", "flex", "--set", total]
+        } else {
+            let mut a = train_args(rd, total);
+            a.extend_from_slice(&["--set", "train.checkpoint_every=50"]);
+            a
+        };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_octorm"))
+            .args(&args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(rng.random_range(300..2500)));
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        let n = check_all();
+        eprintln!("kill {kill}: {n} checkpoints on disk, all load");
+    }
+    // The last resume runs to the end.
+    let run = if ckpts.join("latest").is_file() {
+        octorm(&["train", "--resume", rd, "--device", "flex", "--set", total])
+    } else {
+        let _ = std::fs::remove_dir_all(&run_dir);
+        let mut a = train_args(rd, total);
+        a.extend_from_slice(&["--set", "train.checkpoint_every=50"]);
+        octorm(&a)
+    };
+    ok(&run);
+    assert!(
+        run.stdout.contains("finished after 600 env steps"),
+        "{}",
+        run.stdout
+    );
+    assert!(check_all() >= 1);
+}
