@@ -30,6 +30,9 @@ pub enum EnvKind {
     Atari,
     /// The built-in toy game: catch a small falling ball over a moving background.
     Catch,
+    /// Hollow Knight boss fights (SPEC.md section 7), played over TCP through the game-side
+    /// bridge (`docs/hollow-knight-protocol.md`).
+    HollowKnight,
 }
 
 /// `[env]`: the environment and its protocol.
@@ -51,6 +54,44 @@ pub struct EnvSection {
     pub full_action_space: bool,
     /// Side of the square frame the visual module sees (area-filtered from the raw frame).
     pub image_size: u32,
+    /// `kind = "hollow_knight"`: the game bridge's `host:port` (it runs on the game machine).
+    pub address: String,
+    /// `kind = "hollow_knight"`: the bridge's shared token (none: an empty token). Saved in the
+    /// run's `config.toml` like every setting; `token_file` keeps it out of the run directory.
+    pub token: Option<String>,
+    /// `kind = "hollow_knight"`: a file holding the token (surrounding whitespace ignored);
+    /// not together with `token`.
+    pub token_file: Option<PathBuf>,
+    /// `kind = "hollow_knight"`: the boss (`Mawlek`, `Hornet Protector`, `Pure Vessel`, ...; case
+    /// and spaces do not matter); empty: the one the bridge announces. It picks the enemies
+    /// whose damage counts fully.
+    pub boss: String,
+    /// `kind = "hollow_knight"`: enemy names whose damage counts fully; empty: the reference's
+    /// list for `boss`.
+    pub major_enemies: Vec<String>,
+    /// `kind = "hollow_knight"`: damage dealt is divided by this (the reference: 32, its nail
+    /// damage, so a nail hit on the boss is worth about 1).
+    pub nail_damage: f64,
+    /// `kind = "hollow_knight"`: weight of damage dealt to enemies other than the boss (0.3).
+    pub minor_enemy_weight: f64,
+    /// `kind = "hollow_knight"`: reward per mask healed (the reference: 2).
+    pub heal_reward: f64,
+    /// `kind = "hollow_knight"`: the scene a fight returns to when it ends (the Hall of Gods).
+    pub hub_scene: String,
+    /// `kind = "hollow_knight"`: seconds to connect and finish the handshake, per attempt.
+    pub connect_timeout_secs: f64,
+    /// `kind = "hollow_knight"`: seconds a step may take before the connection counts as
+    /// dropped (a step is 1/9 s at the paper's rate).
+    pub step_timeout_secs: f64,
+    /// `kind = "hollow_knight"`: seconds a reset may take (walking into the fight).
+    pub reset_timeout_secs: f64,
+    /// `kind = "hollow_knight"`: retries after a failed connect or reset before giving up.
+    pub reconnect_attempts: u32,
+    /// `kind = "hollow_knight"`: seconds before the first retry, doubled after each (at most
+    /// 30 s).
+    pub reconnect_backoff_secs: f64,
+    /// `kind = "hollow_knight"`: stop retrying after this many seconds in all.
+    pub reconnect_max_secs: f64,
     /// Settings of the toy game, used when `kind = "catch"`.
     pub catch: CatchSection,
 }
@@ -66,6 +107,21 @@ impl Default for EnvSection {
             max_episode_frames: 108_000,
             full_action_space: false,
             image_size: 64,
+            address: "127.0.0.1:7799".into(),
+            token: None,
+            token_file: None,
+            boss: String::new(),
+            major_enemies: Vec::new(),
+            nail_damage: 32.0,
+            minor_enemy_weight: 0.3,
+            heal_reward: 2.0,
+            hub_scene: "GG_Workshop".into(),
+            connect_timeout_secs: 5.0,
+            step_timeout_secs: 10.0,
+            reset_timeout_secs: 60.0,
+            reconnect_attempts: 10,
+            reconnect_backoff_secs: 0.5,
+            reconnect_max_secs: 120.0,
             catch: CatchSection::default(),
         }
     }

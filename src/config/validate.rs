@@ -100,6 +100,34 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
                 },
             );
         }
+        EnvKind::HollowKnight => {
+            let port_ok = e
+                .address
+                .rsplit_once(':')
+                .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok());
+            v.check(port_ok, "env.address", || {
+                format!(
+                    "must be `host:port` (for example `192.168.1.20:7799`), got `{}`",
+                    e.address
+                )
+            });
+            v.check(
+                !(e.token.is_some() && e.token_file.is_some()),
+                "env.token_file",
+                || "set either env.token or env.token_file, not both".to_string(),
+            );
+            v.positive("env.nail_damage", e.nail_damage);
+            v.non_negative("env.minor_enemy_weight", e.minor_enemy_weight);
+            v.non_negative("env.heal_reward", e.heal_reward);
+            v.check(!e.hub_scene.trim().is_empty(), "env.hub_scene", || {
+                "must name a scene (the reference: `GG_Workshop`)".to_string()
+            });
+            v.positive("env.connect_timeout_secs", e.connect_timeout_secs);
+            v.positive("env.step_timeout_secs", e.step_timeout_secs);
+            v.positive("env.reset_timeout_secs", e.reset_timeout_secs);
+            v.non_negative("env.reconnect_backoff_secs", e.reconnect_backoff_secs);
+            v.non_negative("env.reconnect_max_secs", e.reconnect_max_secs);
+        }
     }
     v.in_range(
         "env.repeat_action_probability",

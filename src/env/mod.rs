@@ -5,6 +5,7 @@
 
 pub mod atari;
 pub mod catch;
+pub mod hollow_knight;
 mod resize;
 
 pub use resize::AreaResize;
@@ -135,6 +136,11 @@ pub trait Env {
     fn object_masks(&self) -> Option<Vec<u8>> {
         None
     }
+    /// Messages about the environment's own health since the last call (a dropped
+    /// connection, a reconnect), for the run log.
+    fn take_notes(&mut self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -152,6 +158,8 @@ pub enum EnvError {
     InvalidAction { action: Action, space: ActionSpace },
     #[error("step called before reset")]
     NotReset,
+    #[error(transparent)]
+    HollowKnight(#[from] hollow_knight::HollowKnightError),
 }
 
 /// Builds the environment a config names.
@@ -159,5 +167,6 @@ pub fn make(config: &EnvSection) -> Result<Box<dyn Env>, EnvError> {
     match config.kind {
         EnvKind::Atari => Ok(Box::new(atari::AtariEnv::new(config)?)),
         EnvKind::Catch => Ok(Box::new(catch::CatchEnv::new(&config.catch))),
+        EnvKind::HollowKnight => Ok(Box::new(hollow_knight::HollowKnightEnv::new(config)?)),
     }
 }

@@ -475,6 +475,9 @@ pub fn train(
         };
         actor.record(latents, action as i64);
         let step = env.step(&space.action(action))?;
+        for note in env.take_notes() {
+            rd.log(&format!("env at step {}: {note}", meta.env_steps + 1));
+        }
         replay.push(Transition {
             frame: &perceived.frame,
             objects: &perceived.objects,

@@ -405,7 +405,14 @@ mod tests {
         let e = parse_line("1: <DamageTaken>|<seven>|<-1>").unwrap_err();
         assert!(e.to_string().contains("`seven`"), "{e}");
         assert_eq!(parse_line("  \r\n"), Err(LogLineError::Empty));
-        for junk in ["|||", "<Heal>", "<Heal>|", "9999999999999999999999: x", "::", "é|<"] {
+        for junk in [
+            "|||",
+            "<Heal>",
+            "<Heal>|",
+            "9999999999999999999999: x",
+            "::",
+            "é|<",
+        ] {
             let _ = parse_line(junk);
         }
     }
@@ -440,8 +447,14 @@ mod tests {
         let path = dir.path().join("custom_log.log");
         let mut tail = LogTail::new(&path);
         assert_eq!(tail.poll().unwrap(), TailRead::default());
-        append(&path, b"1: <SceneChanged>|<GG_Mawlek>\r\n2: <EnableEnemy>|<Maw");
-        assert_eq!(tail.poll().unwrap().lines, ["1: <SceneChanged>|<GG_Mawlek>"]);
+        append(
+            &path,
+            b"1: <SceneChanged>|<GG_Mawlek>\r\n2: <EnableEnemy>|<Maw",
+        );
+        assert_eq!(
+            tail.poll().unwrap().lines,
+            ["1: <SceneChanged>|<GG_Mawlek>"]
+        );
         assert!(tail.poll().unwrap().lines.is_empty());
         append(&path, b"lek Body>|<750>");
         assert!(tail.poll().unwrap().lines.is_empty());
@@ -467,7 +480,10 @@ mod tests {
     fn tail_restarts_on_a_truncated_or_rewritten_log() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("custom_log.log");
-        append(&path, b"1: <SceneChanged>|<GG_Workshop>\n2: <Heal>|<9>|<1>\n3: <Dam");
+        append(
+            &path,
+            b"1: <SceneChanged>|<GG_Workshop>\n2: <Heal>|<9>|<1>\n3: <Dam",
+        );
         let mut tail = LogTail::new(&path);
         assert_eq!(tail.poll().unwrap().lines.len(), 2);
 

@@ -1,0 +1,609 @@
+//! Hollow Knight boss fights (SPEC.md section 7), played over TCP: the game runs on a Windows
+//! machine with the event mod and the game-side bridge, which listens for this environment,
+//! the trainer side. The wire protocol is in [`protocol`] and
+//! `docs/hollow-knight-protocol.md`; the mod's log lines in [`events`].
+//!
+//! # Actions
+//!
+//! `ActionSpace::MultiBinary(8)`, keys `W A S D J K L I` (move up, left, down, right; attack;
+//! jump; dash; spell): bit `i` of the mask holds key `i` down until the next step. The bridge
+//! presses and releases only the keys that changed.
+//!
+//! # Reward, life loss, episode end
+//!
+//! Computed here from the events in each observation, as the OC-STORM reference does
+//! ([`reward`] has each term):
+//!
+//! - damage dealt: `-delta / 32` per enemy health drop, weight 1 on the boss, 0.3 on other
+//!   enemies (`env.nail_damage`, `env.minor_enemy_weight`, boss from `env.boss`);
+//! - healing: `+2` per mask (`env.heal_reward`);
+//! - damage taken: no reward; [`Step::life_lost`], which the replay buffer stores as a
+//!   termination;
+//! - the scene going back to `GG_Workshop` (`env.hub_scene`): [`Step::terminated`]; a win
+//!   when the player's health, tracked from the events since the reset's `hp`, is above 0
+//!   ([`HollowKnightEnv::last_win`]). An observation the bridge marks `terminated` ends the
+//!   episode too; without a hub event in it, its `win` flag is the verdict.
+//! - an observation the bridge marks `truncated` (its watchdog, the game leaving the fight
+//!   some other way) truncates the episode.
+//!
+//! The reset observation's events are not scored (the reference skips to the log's end when a
+//! fight starts).
+//!
+//! # A dropped connection
+//!
+//! When the connection fails during a step (closed, reset, a timeout, a message that does not
+//! decode, an `Error` from the bridge), the step returns the last frame with no reward and
+//! `truncated = true`, so the episode closes cleanly and the replay keeps every stored step.
+//! The next [`reset`](Env::reset) reconnects, waiting `env.reconnect_backoff_secs` before the
+//! first retry and twice as long before each next one, for at most `env.reconnect_attempts`
+//! retries and `env.reconnect_max_secs` seconds. Each drop and reconnection is printed to
+//! stderr (`hollow_knight: ...`) and kept in [`HollowKnightEnv::notes`]. A refused handshake
+//! (another protocol version, a wrong token) is an error at once: retrying cannot fix it.
+
+pub mod events;
+pub mod protocol;
+pub mod reward;
+
+use super::{Action, ActionSpace, Env, EnvError, Frame, Observation, Step};
+use crate::config::EnvSection;
+use protocol::{GameConfig, Message, ProtocolError};
+use reward::{RewardTerms, Scorer};
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// The keys, in bit order.
+pub const KEYS: [&str; 8] = ["W", "A", "S", "D", "J", "K", "L", "I"];
+/// The longest wait between two connection attempts.
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
+
+/// What can stop the Hollow Knight environment.
+#[derive(Debug, thiserror::Error)]
+pub enum HollowKnightError {
+    #[error("cannot read the Hollow Knight token file {path}")]
+    TokenFile {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the Hollow Knight token file {0} is empty")]
+    EmptyTokenFile(PathBuf),
+    #[error("cannot resolve the Hollow Knight bridge address `{address}`: {detail}")]
+    Address { address: String, detail: String },
+    #[error(
+        "cannot reach the Hollow Knight bridge at {address} after {attempts} attempt{} in {seconds:.1} s; last error: {last}",
+        plural(.attempts)
+    )]
+    Unreachable {
+        address: String,
+        attempts: u32,
+        seconds: f64,
+        last: String,
+    },
+    #[error("the Hollow Knight bridge at {address} refused this trainer")]
+    Refused {
+        address: String,
+        #[source]
+        source: ProtocolError,
+    },
+    #[error(
+        "the Hollow Knight bridge at {address} announces {got}; this environment needs {expected}"
+    )]
+    Incompatible {
+        address: String,
+        got: String,
+        expected: String,
+    },
+    #[error(
+        "unknown Hollow Knight boss `{boss}` and no env.major_enemies given; known bosses: {known}"
+    )]
+    UnknownBoss { boss: String, known: String },
+}
+
+fn plural(n: &u32) -> &'static str {
+    if *n == 1 { "" } else { "s" }
+}
+
+/// Connection and retry settings, from the config.
+#[derive(Debug, Clone)]
+struct Link {
+    address: String,
+    token: String,
+    connect_timeout: Duration,
+    step_timeout: Duration,
+    reset_timeout: Duration,
+    retries: u32,
+    backoff: Duration,
+    retry_for: Duration,
+}
+
+/// Seconds from the config as a duration; out-of-range values (a config that skipped
+/// validation) become 1 ms or a year, so no deadline arithmetic overflows.
+fn secs(s: f64) -> Duration {
+    let s = if s.is_finite() { s } else { 3.0e7 };
+    Duration::from_secs_f64(s.clamp(0.001, 3.0e7))
+}
+
+/// Resolves the token: `env.token`, else the contents of `env.token_file`, else none (empty).
+fn token(config: &EnvSection) -> Result<String, HollowKnightError> {
+    if let Some(t) = &config.token {
+        return Ok(t.clone());
+    }
+    let Some(path) = &config.token_file else {
+        return Ok(String::new());
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| HollowKnightError::TokenFile {
+        path: path.clone(),
+        source,
+    })?;
+    let t = text.trim();
+    if t.is_empty() {
+        return Err(HollowKnightError::EmptyTokenFile(path.clone()));
+    }
+    Ok(t.to_string())
+}
+
+/// The trainer side of a Hollow Knight fight.
+pub struct HollowKnightEnv {
+    config: EnvSection,
+    link: Link,
+    stream: Option<TcpStream>,
+    /// The game as the first Welcome announced it; a reconnection must announce the same.
+    game: GameConfig,
+    bridge: String,
+    scorer: Scorer,
+    last_frame: Frame,
+    in_episode: bool,
+    last_win: Option<bool>,
+    reconnects: u64,
+    notes: Vec<String>,
+    /// Notes already handed to [`Env::take_notes`].
+    notes_taken: usize,
+}
+
+/// Counts retries against the attempt and time limits and sleeps between them.
+struct Backoff {
+    retries: u32,
+    limit: u32,
+    started: Instant,
+    retry_for: Duration,
+    delay: Duration,
+}
+
+impl Backoff {
+    fn new(link: &Link) -> Self {
+        Self {
+            retries: 0,
+            limit: link.retries,
+            started: Instant::now(),
+            retry_for: link.retry_for,
+            delay: link.backoff,
+        }
+    }
+
+    /// Waits before the next retry; `false` when the limits allow none.
+    fn wait(&mut self) -> bool {
+        let left = self.retry_for.saturating_sub(self.started.elapsed());
+        if self.retries >= self.limit || left.is_zero() {
+            return false;
+        }
+        self.retries += 1;
+        std::thread::sleep(self.delay.min(left));
+        self.delay = (self.delay * 2).min(MAX_BACKOFF);
+        true
+    }
+
+    fn attempts(&self) -> u32 {
+        self.retries + 1
+    }
+}
+
+impl HollowKnightEnv {
+    /// Connects to the bridge at `config.address` (retrying as the config allows) and learns
+    /// the game's frame size, key map and boss.
+    pub fn new(config: &EnvSection) -> Result<Self, EnvError> {
+        let link = Link {
+            address: config.address.clone(),
+            token: token(config)?,
+            connect_timeout: secs(config.connect_timeout_secs),
+            step_timeout: secs(config.step_timeout_secs),
+            reset_timeout: secs(config.reset_timeout_secs),
+            retries: config.reconnect_attempts,
+            backoff: secs(config.reconnect_backoff_secs),
+            retry_for: secs(config.reconnect_max_secs),
+        };
+        let mut backoff = Backoff::new(&link);
+        let (stream, welcome) = connect_retrying(&link, &mut backoff)?;
+        let game = welcome.game;
+        if game.keys.len() != KEYS.len() {
+            return Err(HollowKnightError::Incompatible {
+                address: link.address.clone(),
+                got: format!("{} keys ({})", game.keys.len(), game.keys.join(" ")),
+                expected: format!("{} keys ({})", KEYS.len(), KEYS.join(" ")),
+            }
+            .into());
+        }
+        let boss = if config.boss.trim().is_empty() {
+            game.boss.clone()
+        } else {
+            config.boss.clone()
+        };
+        let mut terms = if config.major_enemies.is_empty() {
+            let names =
+                reward::major_enemies(&boss).ok_or_else(|| HollowKnightError::UnknownBoss {
+                    boss: boss.clone(),
+                    known: reward::known_bosses().join(", "),
+                })?;
+            RewardTerms::reference(names)
+        } else {
+            let names: Vec<&str> = config.major_enemies.iter().map(String::as_str).collect();
+            RewardTerms::reference(&names)
+        };
+        terms.nail_damage = config.nail_damage;
+        terms.minor_enemy_weight = config.minor_enemy_weight;
+        terms.heal_reward = config.heal_reward;
+        terms.hub_scene = config.hub_scene.clone();
+        let last_frame = Frame::new(game.width as usize, game.height as usize);
+        Ok(Self {
+            config: config.clone(),
+            link,
+            stream: Some(stream),
+            game,
+            bridge: welcome.server,
+            scorer: Scorer::new(terms),
+            last_frame,
+            in_episode: false,
+            last_win: None,
+            reconnects: 0,
+            notes: Vec::new(),
+            notes_taken: 0,
+        })
+    }
+
+    /// The game as the bridge announced it.
+    pub fn game(&self) -> &GameConfig {
+        &self.game
+    }
+
+    /// The reward constants in use.
+    pub fn reward_terms(&self) -> &RewardTerms {
+        self.scorer.terms()
+    }
+
+    /// The player's health, from the reset's `hp` and the events since.
+    pub fn hp(&self) -> i64 {
+        self.scorer.hp()
+    }
+
+    /// Whether the last episode that terminated was won; `None` before the first, and after a
+    /// reset until the next termination.
+    pub fn last_win(&self) -> Option<bool> {
+        self.last_win
+    }
+
+    /// How many times the environment reconnected after a drop.
+    pub fn reconnects(&self) -> u64 {
+        self.reconnects
+    }
+
+    /// Every drop and reconnection so far, in order (also printed to stderr).
+    pub fn notes(&self) -> &[String] {
+        &self.notes
+    }
+
+    fn note(&mut self, text: String) {
+        eprintln!("hollow_knight: {text}");
+        self.notes.push(text);
+    }
+
+    fn drop_connection(&mut self, why: &str) {
+        if let Some(mut s) = self.stream.take() {
+            let _ = s.set_write_timeout(Some(Duration::from_millis(200)));
+            let _ = protocol::write_message(
+                &mut s,
+                &Message::Bye(protocol::Bye {
+                    reason: why.to_string(),
+                }),
+            );
+            let _ = s.shutdown(std::net::Shutdown::Both);
+        }
+    }
+
+    /// Sends `msg` and waits up to `timeout` for the Observation that answers it.
+    fn exchange(
+        &mut self,
+        msg: &Message,
+        timeout: Duration,
+    ) -> Result<protocol::Observation, ProtocolError> {
+        let stream = self.stream.as_mut().ok_or(ProtocolError::Closed)?;
+        let _ = stream.set_write_timeout(Some(timeout));
+        protocol::write_message(stream, msg)?;
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(ProtocolError::Io(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    format!("no Observation within {:.1} s", timeout.as_secs_f64()),
+                )));
+            }
+            stream.set_read_timeout(Some(left))?;
+            match protocol::read_message(stream)? {
+                Message::Heartbeat(_) => continue,
+                Message::Observation(o) => {
+                    if (o.width, o.height) != (self.game.width, self.game.height) {
+                        return Err(ProtocolError::Invalid {
+                            kind: "Observation",
+                            detail: format!(
+                                "frame {}x{}, but the game was announced as {}x{}",
+                                o.width, o.height, self.game.width, self.game.height
+                            ),
+                        });
+                    }
+                    return Ok(o);
+                }
+                Message::Error(e) => {
+                    return Err(ProtocolError::Peer {
+                        code: e.code,
+                        message: e.message,
+                    });
+                }
+                Message::Bye(b) => {
+                    return Err(ProtocolError::Peer {
+                        code: protocol::ErrorCode::Other,
+                        message: format!("the bridge said goodbye: {}", b.reason),
+                    });
+                }
+                other => {
+                    return Err(ProtocolError::Unexpected {
+                        got: other.kind(),
+                        expected: "Observation",
+                    });
+                }
+            }
+        }
+    }
+
+    /// Connects again after a drop, checking the bridge still runs the same game.
+    fn reconnect(&mut self, backoff: &mut Backoff) -> Result<(), HollowKnightError> {
+        let (stream, welcome) = connect_retrying(&self.link, backoff)?;
+        let (old, new) = (&self.game, &welcome.game);
+        if (new.width, new.height, new.keys.len()) != (old.width, old.height, old.keys.len()) {
+            return Err(HollowKnightError::Incompatible {
+                address: self.link.address.clone(),
+                got: format!("{}x{} with {} keys", new.width, new.height, new.keys.len()),
+                expected: format!(
+                    "the {}x{} with {} keys it announced first",
+                    old.width,
+                    old.height,
+                    old.keys.len()
+                ),
+            });
+        }
+        self.stream = Some(stream);
+        self.reconnects += 1;
+        let n = self.reconnects;
+        self.note(format!(
+            "reconnected to {} (reconnection {n}, after {} attempt(s))",
+            self.link.address,
+            backoff.attempts()
+        ));
+        Ok(())
+    }
+}
+
+fn resolve(address: &str) -> Result<Vec<SocketAddr>, HollowKnightError> {
+    let err = |detail: String| HollowKnightError::Address {
+        address: address.to_string(),
+        detail,
+    };
+    let addrs: Vec<SocketAddr> = address
+        .to_socket_addrs()
+        .map_err(|e| err(e.to_string()))?
+        .collect();
+    if addrs.is_empty() {
+        return Err(err("no addresses".into()));
+    }
+    Ok(addrs)
+}
+
+/// One connection attempt: TCP connect and handshake.
+fn connect_once(link: &Link) -> Result<(TcpStream, protocol::Welcome), ProtocolError> {
+    let addrs = resolve(&link.address).map_err(|e| {
+        ProtocolError::Io(std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            e.to_string(),
+        ))
+    })?;
+    let mut last = None;
+    for addr in addrs {
+        match TcpStream::connect_timeout(&addr, link.connect_timeout) {
+            Ok(mut s) => {
+                let _ = s.set_nodelay(true);
+                s.set_read_timeout(Some(link.connect_timeout))?;
+                s.set_write_timeout(Some(link.connect_timeout))?;
+                let client = concat!("octorm ", env!("CARGO_PKG_VERSION"));
+                let welcome = protocol::client_handshake(&mut s, &link.token, client)?;
+                return Ok((s, welcome));
+            }
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(ProtocolError::Io(last.unwrap_or_else(|| {
+        std::io::Error::new(std::io::ErrorKind::NotFound, "no address")
+    })))
+}
+
+/// Connects, retrying with backoff; a refusal of the version or token ends it at once.
+fn connect_retrying(
+    link: &Link,
+    backoff: &mut Backoff,
+) -> Result<(TcpStream, protocol::Welcome), HollowKnightError> {
+    resolve(&link.address)?;
+    loop {
+        match connect_once(link) {
+            Ok(ok) => return Ok(ok),
+            Err(e) if e.is_refusal() => {
+                return Err(HollowKnightError::Refused {
+                    address: link.address.clone(),
+                    source: e,
+                });
+            }
+            Err(e) => {
+                if !backoff.wait() {
+                    return Err(HollowKnightError::Unreachable {
+                        address: link.address.clone(),
+                        attempts: backoff.attempts(),
+                        seconds: backoff.started.elapsed().as_secs_f64(),
+                        last: e.to_string(),
+                    });
+                }
+            }
+        }
+    }
+}
+
+impl Env for HollowKnightEnv {
+    fn take_notes(&mut self) -> Vec<String> {
+        let new = self.notes[self.notes_taken..].to_vec();
+        self.notes_taken = self.notes.len();
+        new
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace::MultiBinary(KEYS.len())
+    }
+
+    fn action_names(&self) -> Vec<String> {
+        KEYS.iter().map(|k| k.to_string()).collect()
+    }
+
+    fn frame_size(&self) -> (usize, usize) {
+        (self.game.width as usize, self.game.height as usize)
+    }
+
+    /// Starts a fight. The game cannot be seeded; `seed` is ignored.
+    fn reset(&mut self, _seed: Option<u64>) -> Result<Observation, EnvError> {
+        self.in_episode = false;
+        self.last_win = None;
+        let mut backoff = Backoff::new(&self.link);
+        loop {
+            if self.stream.is_none() {
+                self.reconnect(&mut backoff)?;
+            }
+            let timeout = self.link.reset_timeout;
+            let result = self
+                .exchange(&Message::Reset(protocol::Reset {}), timeout)
+                .and_then(|o| Ok((protocol::decode_frame(&o)?, o.hp)));
+            match result {
+                Ok((frame, hp)) => {
+                    self.scorer.start(hp);
+                    self.last_frame = frame.clone();
+                    self.in_episode = true;
+                    return Ok(Observation { frame });
+                }
+                Err(e) => {
+                    let why = format!("reset failed: {e}");
+                    self.drop_connection(&why);
+                    self.note(format!("{why}; reconnecting to {}", self.link.address));
+                    if !backoff.wait() {
+                        return Err(HollowKnightError::Unreachable {
+                            address: self.link.address.clone(),
+                            attempts: backoff.attempts(),
+                            seconds: backoff.started.elapsed().as_secs_f64(),
+                            last: e.to_string(),
+                        }
+                        .into());
+                    }
+                }
+            }
+        }
+    }
+
+    fn step(&mut self, action: &Action) -> Result<Step, EnvError> {
+        if !self.in_episode {
+            return Err(EnvError::NotReset);
+        }
+        let keys = match *action {
+            Action::MultiBinary(m) if m < 1 << KEYS.len() => m as u32,
+            _ => {
+                return Err(EnvError::InvalidAction {
+                    action: action.clone(),
+                    space: self.action_space(),
+                });
+            }
+        };
+        let timeout = self.link.step_timeout;
+        let result = self
+            .exchange(&Message::Step(protocol::Step { keys }), timeout)
+            .and_then(|o| Ok((protocol::decode_frame(&o)?, o)));
+        let (frame, obs) = match result {
+            Ok(ok) => ok,
+            Err(e) => {
+                let why = format!("connection lost during a step: {e}");
+                self.drop_connection(&why);
+                self.note(format!(
+                    "{why}; the episode ends truncated and the next reset reconnects"
+                ));
+                self.in_episode = false;
+                return Ok(Step {
+                    observation: Observation {
+                        frame: self.last_frame.clone(),
+                    },
+                    reward: 0.0,
+                    terminated: false,
+                    truncated: true,
+                    life_lost: false,
+                });
+            }
+        };
+        let outcome = self.scorer.score(&obs.events);
+        let terminated = outcome.fight_over || obs.terminated;
+        let truncated = obs.truncated && !terminated;
+        if terminated {
+            self.last_win = Some(if outcome.fight_over {
+                outcome.hp > 0
+            } else {
+                obs.win
+            });
+        }
+        if terminated || truncated {
+            self.in_episode = false;
+        }
+        self.last_frame = frame.clone();
+        Ok(Step {
+            observation: Observation { frame },
+            reward: outcome.reward as f32,
+            terminated,
+            truncated,
+            life_lost: outcome.life_lost,
+        })
+    }
+
+    fn describe(&self) -> String {
+        let g = &self.game;
+        let boss = if self.config.boss.trim().is_empty() {
+            &g.boss
+        } else {
+            &self.config.boss
+        };
+        format!(
+            "Hollow Knight, boss {boss}, over TCP to the bridge `{}` at {} (protocol v{}): {}x{} {} frames at {} steps/s, keys {} (bridge keys {})",
+            self.bridge,
+            self.link.address,
+            protocol::PROTOCOL_VERSION,
+            g.width,
+            g.height,
+            g.encoding,
+            g.fps,
+            KEYS.join(" "),
+            g.keys.join(" "),
+        )
+    }
+}
+
+impl Drop for HollowKnightEnv {
+    fn drop(&mut self) {
+        self.drop_connection("the trainer is closing");
+    }
+}
