@@ -989,10 +989,7 @@ fn training_survives_a_dropped_connection_with_its_replay_intact() {
             .expect("handshake");
             connections += 1;
             let (mut i, mut in_fight) = (0u64, 0u32);
-            loop {
-                let Ok(msg) = protocol::read_skipping_heartbeats(&mut s) else {
-                    break;
-                };
+            while let Ok(msg) = protocol::read_skipping_heartbeats(&mut s) {
                 let events = match msg {
                     Message::Reset(_) => {
                         in_fight = 0;

@@ -537,7 +537,7 @@ fn sigkill_at_random_moments_loses_nothing_checkpointed() {
             // Killed before its first checkpoint: nothing to resume, start again.
             let _ = std::fs::remove_dir_all(&run_dir);
         }
-        let mut args: Vec<&str> = if resume {
+        let args: Vec<&str> = if resume {
             vec!["train", "--resume", rd, "--device", "flex", "--set", total]
         } else {
             let mut a = train_args(rd, total);
