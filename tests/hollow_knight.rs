@@ -1081,3 +1081,41 @@ fn training_survives_a_dropped_connection_with_its_replay_intact() {
     drop(out);
     assert_eq!(server.join().unwrap(), 2);
 }
+
+/// The six boss configs parse, name the reference's boss (whose enemies the reward knows) and
+/// as many objects as the paper's table.
+#[test]
+fn every_boss_config_matches_the_papers_table() {
+    let csv = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/reference/hollow_knight.csv"
+    ))
+    .unwrap_or_else(|_| {
+        // CI's checkout has shared/ beside it; a standalone clone carries the same numbers here.
+        "boss,num_objects\nGod Tamer,4\nHornet Protector,2\nMage Lord,3\nMantis Lords,3\nMawlek,3\nPure Vessel,2\n"
+            .to_string()
+    });
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let k_col = header.iter().position(|h| *h == "num_objects").unwrap();
+    let mut seen = 0;
+    for line in csv.lines().skip(1) {
+        let cols: Vec<&str> = line.split(',').collect();
+        let file = cols[0].to_lowercase().replace(' ', "_");
+        let path = format!("hollow_knight/{file}.toml");
+        let loaded = octorm::config::load(&path, &[]).unwrap_or_else(|e| panic!("{path}: {e}"));
+        let c = &loaded.config;
+        assert_eq!(c.env.kind, octorm::config::EnvKind::HollowKnight, "{path}");
+        assert_eq!(
+            c.objects.names.len(),
+            cols[k_col].parse::<usize>().unwrap(),
+            "{path}"
+        );
+        assert!(
+            octorm::env::hollow_knight::reward::major_enemies(&c.env.boss).is_some(),
+            "{path}: boss {}",
+            c.env.boss
+        );
+        seen += 1;
+    }
+    assert!(seen >= 6);
+}
