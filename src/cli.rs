@@ -14,6 +14,13 @@ use std::process::ExitCode;
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Show more log messages on stderr (-v info, -vv debug, -vvv trace); `RUST_LOG`
+    /// overrides. train.log always gets info and above.
+    #[arg(long, short, global = true, action = clap::ArgAction::Count, conflicts_with = "quiet")]
+    pub verbose: u8,
+    /// Only errors on stderr.
+    #[arg(long, short, global = true)]
+    pub quiet: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -226,6 +233,11 @@ pub struct DevicesArgs {
 /// (0 success, 1 failure, 2 bad usage or bad config).
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    crate::logging::init(if cli.quiet {
+        -1
+    } else {
+        cli.verbose.min(3) as i8
+    });
     match run(cli) {
         Ok(code) => code,
         Err(err) => {

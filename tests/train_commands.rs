@@ -381,9 +381,13 @@ fn train_and_eval_with_multi_binary_keys() {
     let run_dir = dir.path().join("run");
     let rd = run_dir.to_str().unwrap();
     let mut args = train_args(rd, "train.total_steps=150");
-    args.extend_from_slice(&["--set", "env.catch.keys=true"]);
+    args.extend_from_slice(&["--set", "env.catch.keys=true", "--verbose"]);
     let run = octorm(&args);
     ok(&run);
+    // The run's log lines go through tracing: into train.log, and on stderr with --verbose.
+    let log = std::fs::read_to_string(run_dir.join("train.log")).unwrap();
+    assert!(log.contains("INFO") && log.contains("start "), "{log}");
+    assert!(run.stderr.contains("start "), "{}", run.stderr);
     let m = metrics(&run_dir);
     let train = m
         .iter()

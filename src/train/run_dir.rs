@@ -84,10 +84,15 @@ impl RunDir {
                 .map(BufWriter::new)
                 .map_err(io_err(path, &format!("cannot open {name}")))
         };
+        let log = append("train.log")?;
+        // Every `info` and above of the process goes into train.log while the run is open.
+        if let Ok(f) = log.get_ref().try_clone() {
+            crate::logging::set_run_log(Some(f));
+        }
         Ok(Self {
             path: path.to_path_buf(),
             metrics: append("metrics.jsonl")?,
-            log: append("train.log")?,
+            log,
         })
     }
 
@@ -109,10 +114,21 @@ impl RunDir {
         let _ = self.metrics.flush();
     }
 
-    /// Appends a line to train.log.
+    /// Logs a line of the run (`info`): into train.log, and on stderr with `--verbose`. Without
+    /// a `tracing` subscriber (octorm used as a library), it is written to train.log directly.
     pub fn log(&mut self, line: &str) {
-        let _ = writeln!(self.log, "{line}");
-        let _ = self.log.flush();
+        if tracing::dispatcher::has_been_set() {
+            tracing::info!("{line}");
+        } else {
+            let _ = writeln!(self.log, "{line}");
+            let _ = self.log.flush();
+        }
+    }
+}
+
+impl Drop for RunDir {
+    fn drop(&mut self) {
+        crate::logging::set_run_log(None);
     }
 }
 

@@ -292,7 +292,7 @@ impl HollowKnightEnv {
     }
 
     fn note(&mut self, text: String) {
-        eprintln!("hollow_knight: {text}");
+        tracing::warn!("hollow_knight: {text}");
         self.notes.push(text);
     }
 
