@@ -76,9 +76,30 @@ class OfficialCutie:
         self.net, cfg = W.load_cutie(src, source.get("model", "small"), ckpt, seed)
         self.core = InferenceCore(self.net, cfg)
         self.tap = W.TransformerTap(self.net)
+        self.top_k = int(cfg.top_k)
+        self.ties = None
+        self._watch_topk()
         self.frame = manifest["frame"]
         self.resize = manifest["resize"]
         self.fq = manifest["dims"]["feature_queries"]
+        self.hw = (manifest["resolution"][0] // 16) * (manifest["resolution"][1] // 16)
+
+    def _watch_topk(self):
+        """Wraps the memory manager's do_softmax to count, per frame, the query pixels whose
+        top-k boundary is a tie (k-th and (k+1)-th similarity within 1e-6): there the tokens
+        chosen depend on the top-k implementation's tie order (PyTorch's and ONNX Runtime's
+        differ), the main reason two correct implementations part on flat backgrounds."""
+        from cutie.inference import memory_manager
+
+        original = memory_manager.do_softmax
+
+        def counting(similarity, top_k=None, **kwargs):
+            if top_k is not None and similarity.shape[1] > top_k:
+                v = torch.topk(similarity, k=top_k + 1, dim=1)[0]
+                self.ties = int(((v[:, top_k - 1] - v[:, top_k]).abs() < 1e-6).sum())
+            return original(similarity, top_k=top_k, **kwargs)
+
+        memory_manager.do_softmax = counting
 
     def image(self, rgb):
         return torch.from_numpy(hostio.prep_frame(rgb, self.frame, self.resize))
@@ -104,7 +125,8 @@ class OfficialCutie:
         query = self.tap.query.numpy()  # [K, Q, C]
         present = fg > 0
         feats = np.where(present[:, None], query[:, : self.fq].reshape(len(fg), -1), 0).astype(np.float32)
-        return present, feats, fg
+        return present, feats, {"fg": fg.tolist(), "fg_near_ties": self.tap.near_ties()[0].tolist(),
+                                "topk_ties": self.ties}
 
 
 def main():
@@ -128,12 +150,14 @@ def main():
     ref.prompt(annotations, k)
     t_prompt = time.time() - t0
     ref.reset()
-    reference, t_frames = [], []
+    reference, t_frames, notes = [], [], []
     for p in paths:
         t1 = time.time()
-        present, feats, _ = ref.step(hostio.load_rgb(p))
+        present, feats, info = ref.step(hostio.load_rgb(p))
         t_frames.append(time.time() - t1)
         reference.append((present, feats))
+        notes.append(f"topk-ties {info['topk_ties']}/{ref.hw} fg {info['fg']} near-ties "
+                     f"{info['fg_near_ties']}")
     print(f"official PyTorch ({a.threads} threads): prompt {t_prompt:.2f} s, "
           f"{np.mean(t_frames) * 1000:.0f} ms per frame (median {np.median(t_frames) * 1000:.0f})")
 
@@ -142,7 +166,9 @@ def main():
     records, dt = hostio.run_octorm(a.octorm, a.config, a.frames, a.export, a.annotations,
                                     "cutie", a.out, a.threads)
     print(f"octorm: {dt:.1f} s for {len(records)} frames (prompt and start-up included)")
-    ok = hostio.compare(reference, records, names, a.tolerance, verbose=not a.quiet)
+    ok = hostio.compare(reference, records, names, a.tolerance, verbose=not a.quiet, notes=notes)
+    print("  (topk-ties: query pixels whose top-k boundary is a tie in the official run; "
+          "near-ties: pixels within 1e-3 of flipping an object's fg decision)")
     sys.exit(0 if ok else 1)
 
 

@@ -167,7 +167,7 @@ def run_octorm(binary, config, frames, export, annotations, extractor, out_dir, 
 
 # --- comparison ----------------------------------------------------------------------------------
 
-def compare(reference, records, names, feature_tol=1e-3, verbose=True):
+def compare(reference, records, names, feature_tol=1e-3, verbose=True, notes=None):
     """reference: per frame (present [K] bools, features [K, D] float32). records: octorm's JSON
     lines. Prints a line per frame and a summary; returns True when every frame agrees on
     presence and every feature is within feature_tol."""
@@ -193,7 +193,8 @@ def compare(reference, records, names, feature_tol=1e-3, verbose=True):
         if verbose:
             pres = "".join("#" if p else "." for p in rp) + " / " + "".join("#" if p else "." for p in op)
             mark = "" if all(same) else "  PRESENCE DIFFERS"
-            print(f"{i:5d}  {pres:9s}  {max(per):10.3g}  " + " ".join(f"{d:.2g}" for d in per) + mark)
+            note = f"  [{notes[i]}]" if notes else ""
+            print(f"{i:5d}  {pres:9s}  {max(per):10.3g}  " + " ".join(f"{d:.2g}" for d in per) + mark + note)
     w = np.asarray(worst, np.float64)
     print("summary:")
     print(f"  frames compared: {n}; presence agrees on {agree_frames}/{n} frames, "
