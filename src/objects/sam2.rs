@@ -98,9 +98,10 @@ impl Sam2Extractor {
                 manifest.frame, manifest.resolution
             )));
         }
-        if rh != rw || dims.stride == 0 || rh % dims.stride != 0 {
+        // Hiera's stride-32 stage and the neck's x2 top-down step need twice the stride.
+        if rh != rw || dims.stride == 0 || rh % (2 * dims.stride) != 0 {
             return Err(bad(format!(
-                "resolution {rh}x{rw} must be square and a multiple of the stride {}",
+                "resolution {rh}x{rw} must be square and a multiple of twice the stride {}",
                 dims.stride
             )));
         }
