@@ -10,7 +10,7 @@ use crate::objects::annotation::{self, AnnotatedFrame, AnnotationSet, Mask, Obje
 use crate::objects::draw;
 use crate::objects::rules::{self, ColorRule};
 use anyhow::{Context, bail};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -261,11 +261,8 @@ fn collect(
     let mut best: Option<(usize, Frame)> = None;
     while out.len() < n {
         let action = match (args.policy, space) {
-            (Policy::Random, ActionSpace::Discrete(a)) => Action::Discrete(rng.random_range(0..a)),
+            (Policy::Random, _) => space.random(&mut rng),
             (Policy::Cycle, ActionSpace::Discrete(a)) => Action::Discrete((t as usize / 8) % a),
-            (Policy::Random, ActionSpace::MultiBinary(a)) => {
-                Action::MultiBinary(rng.random::<u64>() & ((1 << a) - 1))
-            }
             (Policy::Cycle, ActionSpace::MultiBinary(a)) => {
                 Action::MultiBinary(1 << ((t as usize / 8) % a))
             }

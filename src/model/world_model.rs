@@ -249,6 +249,12 @@ pub struct WorldModel {
     config: WorldModelConfig,
 }
 
+/// `[1, keys]`: the value of each key's bit, `2^i`.
+fn key_powers(keys: usize, device: &Device) -> Tensor<2, Int> {
+    let powers: Vec<i64> = (0..keys).map(|i| 1i64 << i).collect();
+    Tensor::from_data(TensorData::new(powers, [1, keys]), device)
+}
+
 impl WorldModelConfig {
     /// Builds the world model.
     ///
@@ -384,9 +390,7 @@ impl WorldModel {
         let [b, t] = actions.dims();
         let a = self.config.num_actions;
         if self.config.multi_binary {
-            let device = actions.device();
-            let powers: Vec<i64> = (0..a).map(|i| 1i64 << i).collect();
-            let powers = Tensor::<2, Int>::from_data(TensorData::new(powers, [1, a]), &device);
+            let powers = key_powers(a, &actions.device());
             (actions.reshape([b * t, 1]).expand([b * t, a]) / powers)
                 .remainder_scalar(2)
                 .float()
@@ -398,6 +402,18 @@ impl WorldModel {
                 .float()
                 .reshape([b, t, a])
         }
+    }
+
+    /// Key bitmasks (what replay stores and [`action_vectors`](Self::action_vectors) reads) from
+    /// 0/1 key states, bit `i` = key `i`.
+    ///
+    /// # Shapes
+    /// - `keys`: `[n, num_keys]`
+    /// - output: `[n]`
+    pub fn key_bitmask(keys: Tensor<2, Int>) -> Tensor<1, Int> {
+        let [n, k] = keys.dims();
+        let powers = key_powers(k, &keys.device());
+        (keys * powers).sum_dim(1).reshape([n])
     }
 
     /// Tokens of each step: every latent concatenated with the action vector of that step.

@@ -290,12 +290,7 @@ pub fn imagine(
         let sampled = policy.sample(logits);
         let a = match policy {
             PolicyKind::Categorical(_) => sampled.clone().reshape([n]),
-            PolicyKind::MultiBinary(keys) => {
-                let powers: Vec<i64> = (0..keys).map(|i| 1i64 << i).collect();
-                let powers =
-                    Tensor::<2, Int>::from_data(TensorData::new(powers, [1, keys]), device);
-                (sampled.clone() * powers).sum_dim(1).reshape([n])
-            }
+            PolicyKind::MultiBinary(_) => WorldModel::key_bitmask(sampled.clone()),
         };
         let step = wm.imagine_step(&mut state, a);
         let width = match policy {
