@@ -90,11 +90,16 @@ impl AgentConfig {
         // A separate module (its own parameter ids, so the optimiser never touches it) holding
         // a copy of the critic's weights.
         let slow_critic = ema(critic_head(), &critic, 0.0);
-        ActorCritic {
-            slow_critic,
-            actor,
-            critic,
-        }
+        // Ids that a rebuilt agent shares, so a checkpoint's optimiser state finds its params
+        // (paths differ between critic and slow critic, so their ids do too).
+        crate::model::param_ids::stable_param_ids(
+            ActorCritic {
+                slow_critic,
+                actor,
+                critic,
+            },
+            "agent",
+        )
     }
 }
 

@@ -33,6 +33,7 @@ pub mod layers;
 pub mod losses;
 pub mod object_vae;
 pub mod optim;
+pub mod param_ids;
 pub mod stems;
 pub mod transformer;
 pub mod visual_vae;

@@ -266,7 +266,7 @@ impl WorldModelConfig {
         }
         let objects = self.modules.has_objects();
         let visual = self.modules.has_visual();
-        WorldModel {
+        let model = WorldModel {
             object_vae: objects.then(|| self.object_vae().init(device)),
             visual_vae: visual.then(|| self.visual_vae().init(device)),
             object_stem: objects.then(|| self.object_stem().init(device)),
@@ -277,7 +277,9 @@ impl WorldModelConfig {
             reward_head: self.query_head(self.reward_bins).init(device),
             termination_head: self.query_head(1).init(device),
             config: self.clone(),
-        }
+        };
+        // Ids that a rebuilt model shares, so a checkpoint's optimiser state finds its params.
+        super::param_ids::stable_param_ids(model, "world_model")
     }
 }
 
