@@ -181,6 +181,159 @@ fn train_resume_eval() {
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
 }
 
+/// The metrics lines of a run that do not measure time.
+fn untimed(run: &Path) -> Vec<serde_json::Value> {
+    metrics(run)
+        .into_iter()
+        .filter(|v| v["kind"] == "train" || v["kind"] == "episode")
+        .map(|mut v| {
+            v.as_object_mut()
+                .unwrap()
+                .retain(|k, _| !k.contains("second"));
+            v
+        })
+        .collect()
+}
+
+/// Trains `config` for `total` steps in one go and, in another run directory, for `total / 2`
+/// steps then resumed to `total`; asserts the two runs are the same run: the same train and
+/// episode lines (timings aside), the same weights, replay and open episode at the end.
+/// Returns the resumed run's train.log.
+fn assert_resume_is_exact(config: &str, total: u64, extra: &[&str]) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let (uncut, cut) = (dir.path().join("uncut"), dir.path().join("cut"));
+    let half = total / 2;
+    let (steps, half_steps, every) = (
+        format!("train.total_steps={total}"),
+        format!("train.total_steps={half}"),
+        format!("train.checkpoint_every={half}"),
+    );
+    let run = |args: &[&str]| {
+        let r = common::octorm_env(root, args, &[("RAYON_NUM_THREADS", "1")]);
+        ok(&r);
+        r
+    };
+    let train = |rd: &Path, steps: &str| {
+        let mut a = vec![
+            "train",
+            "--config",
+            config,
+            "--device",
+            "flex",
+            "--run-dir",
+            rd.to_str().unwrap(),
+            "--set",
+            steps,
+        ];
+        a.extend_from_slice(TINY);
+        // Every train step logged, so each one's losses are compared.
+        a.extend(["--set", &every, "--set", "logging.log_every=1"]);
+        a.extend_from_slice(extra);
+        run(&a);
+    };
+    train(&uncut, &steps);
+    train(&cut, &half_steps);
+    let resumed = run(&[
+        "train",
+        "--resume",
+        cut.to_str().unwrap(),
+        "--device",
+        "flex",
+        "--set",
+        &steps,
+    ]);
+    assert!(
+        resumed
+            .stdout
+            .contains(&format!("finished after {total} env steps")),
+        "{}",
+        resumed.stdout
+    );
+
+    let (mu, mc) = (untimed(&uncut), untimed(&cut));
+    assert!(mu.iter().filter(|v| v["kind"] == "train").count() > 20);
+    assert_eq!(mu.len(), mc.len());
+    for (a, b) in mu.iter().zip(&mc) {
+        assert_eq!(a, b);
+    }
+    // The end state. (The optimisers' files hold their tensors in hash-map order, so they are
+    // not compared as bytes; the train lines after the cut would differ without their state,
+    // and the library test `a_reloaded_optimiser_continues_its_moments` checks them.)
+    let end = format!("checkpoints/step-{total:09}");
+    for file in ["world_model.safetensors", "agent.safetensors"] {
+        assert_eq!(
+            tensors(&uncut.join(&end).join(file)),
+            tensors(&cut.join(&end).join(file)),
+            "{file} differs"
+        );
+    }
+    for file in ["replay.json", "replay-tail.bin", "session.json"] {
+        let (a, b) = (
+            std::fs::read(uncut.join(&end).join(file)).unwrap(),
+            std::fs::read(cut.join(&end).join(file)).unwrap(),
+        );
+        assert!(a == b, "{file} differs");
+    }
+    std::fs::read_to_string(cut.join("train.log")).unwrap()
+}
+
+/// Cut mid-episode (after training has started) and resumed, a toy run is the run that was
+/// not cut. One thread, as flex's kernels are only promised to be deterministic for a fixed
+/// thread count (two threads gave the same lines here too).
+#[test]
+fn a_resumed_run_is_the_uncut_run() {
+    let log = assert_resume_is_exact("toy/catch.toml", 260, &[]);
+    assert!(
+        log.contains("resume at step 130: the episode goes on from its step 130"),
+        "{log}"
+    );
+}
+
+/// The same for Pong (ALE's state, the built-in extractor's tracks, objects + visual).
+#[test]
+fn a_resumed_atari_run_is_the_uncut_run() {
+    let log = assert_resume_is_exact(
+        "atari/pong.toml",
+        120,
+        &[
+            "--set",
+            "train.warmup_steps=30",
+            "--set",
+            "train.train_ratio=0.5",
+            "--set",
+            "env.image_size=32",
+        ],
+    );
+    assert!(
+        log.contains("resume at step 60: the episode goes on from its step 60"),
+        "{log}"
+    );
+}
+
+/// A safetensors file's tensors by name: dtype, shape and bytes (the header's metadata map is
+/// written in hash-map order, so files are not compared whole).
+fn tensors(path: &Path) -> std::collections::BTreeMap<String, (String, Vec<u8>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let data = &bytes[8 + n..];
+    header
+        .into_iter()
+        .filter(|(k, _)| k != "__metadata__")
+        .map(|(k, v)| {
+            let off = v["data_offsets"].as_array().unwrap();
+            let (a, b) = (
+                off[0].as_u64().unwrap() as usize,
+                off[1].as_u64().unwrap() as usize,
+            );
+            let meta = format!("{} {}", v["dtype"], v["shape"]);
+            (k, (meta, data[a..b].to_vec()))
+        })
+        .collect()
+}
+
 #[test]
 fn nan_loss_stops_with_a_message() {
     let dir = tempfile::tempdir().unwrap();

@@ -190,8 +190,10 @@ impl AtariEnv {
                 key("repeat_action_probability").as_ptr(),
                 self.config.repeat_action_probability as f32,
             );
-            // ALE takes an int seed; fold the 64-bit seed so nearby seeds stay distinct.
-            let folded = ((seed ^ (seed >> 31)) % (i32::MAX as u64)) as i32;
+            // ALE takes an int seed; fold the 64-bit seed so nearby seeds stay distinct. ALE
+            // reads 0 as "seed from the clock" (which randomises the console's RAM at every
+            // reset), so the fold never gives 0.
+            let folded = 1 + ((seed ^ (seed >> 31)) % (i32::MAX as u64 - 1)) as i32;
             ale_sys::setInt(p, key("random_seed").as_ptr(), folded);
             ale_sys::setInt(p, key("frame_skip").as_ptr(), 1);
             ale_sys::loadROM(p, self.rom_path.as_ptr());
@@ -279,6 +281,21 @@ impl AtariEnv {
         unsafe { ale_sys::game_over(self.ale.0) }
     }
 }
+
+/// The adapter's own part of [`Env::save_state`]; ALE's serialised system state follows it.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedAdapter {
+    /// `describe()` of the env that saved it: a state only restores under the same protocol.
+    protocol: String,
+    rng: ChaCha8Rng,
+    episode_frames: u64,
+    lives: i32,
+    started: bool,
+}
+
+/// Magic of a saved Atari state: `OCTA`, a layout version, then the header's length (u32 LE),
+/// the header (JSON) and ALE's bytes.
+const STATE_MAGIC: &[u8; 5] = b"OCTA\x01";
 
 /// An emulator state from [`AtariEnv::snapshot`].
 pub struct Snapshot(*mut ale_sys::ALEState);
@@ -389,6 +406,74 @@ impl Env for AtariEnv {
             truncated,
             life_lost,
         })
+    }
+
+    /// ALE's system state (emulator and ALE's RNG, which sticky actions draw from), encoded,
+    /// behind the adapter's counters and no-op RNG. One thing ALE 0.6 leaves out of it: the
+    /// last action it applied, which a sticky repeat (`repeat_action_probability > 0`) reuses.
+    /// A restored emulator holds NOOP there, so with sticky actions the first raw frame after a
+    /// restore can differ; without them (the default, the paper's protocol) it is exact.
+    fn save_state(&self) -> Result<Option<Vec<u8>>, EnvError> {
+        let header = serde_json::to_vec(&SavedAdapter {
+            protocol: self.describe(),
+            rng: self.rng.clone(),
+            episode_frames: self.episode_frames,
+            lives: self.lives,
+            started: self.started,
+        })
+        .expect("adapter state serialises");
+        // SAFETY: live instance; the state is deleted below, after encoding.
+        let ale = unsafe {
+            let state = ale_sys::cloneSystemState(self.ale.0);
+            let len = ale_sys::encodeStateLen(state);
+            let mut buf = vec![0u8; len.max(0) as usize];
+            ale_sys::encodeState(state, buf.as_mut_ptr().cast(), len);
+            ale_sys::deleteState(state);
+            buf
+        };
+        let mut out = Vec::with_capacity(STATE_MAGIC.len() + 4 + header.len() + ale.len());
+        out.extend_from_slice(STATE_MAGIC);
+        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        out.extend_from_slice(&header);
+        out.extend_from_slice(&ale);
+        Ok(Some(out))
+    }
+
+    fn restore_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
+        let bad = |why: &str| EnvError::State(format!("not an Atari state ({why})"));
+        let rest = state
+            .strip_prefix(STATE_MAGIC.as_slice())
+            .ok_or_else(|| bad("wrong magic or layout version"))?;
+        let (len, rest) = rest.split_at_checked(4).ok_or_else(|| bad("truncated"))?;
+        let len = u32::from_le_bytes(len.try_into().expect("4 bytes")) as usize;
+        let (header, ale) = rest.split_at_checked(len).ok_or_else(|| bad("truncated"))?;
+        let saved: SavedAdapter =
+            serde_json::from_slice(header).map_err(|e| bad(&format!("header: {e}")))?;
+        if saved.protocol != self.describe() {
+            return Err(EnvError::State(format!(
+                "saved by `{}`, restored into `{}`",
+                saved.protocol,
+                self.describe()
+            )));
+        }
+        if ale.is_empty() || ale.len() > i32::MAX as usize {
+            return Err(bad("no emulator state"));
+        }
+        // SAFETY: live instance; ALE decodes a buffer the same build encoded (the checkpoint's
+        // checksum guards against damage); the decoded state is deleted after use.
+        unsafe {
+            let st = ale_sys::decodeState(ale.as_ptr().cast(), ale.len() as i32);
+            if st.is_null() {
+                return Err(bad("ALE could not decode it"));
+            }
+            ale_sys::restoreSystemState(self.ale.0, st);
+            ale_sys::deleteState(st);
+        }
+        self.rng = saved.rng;
+        self.episode_frames = saved.episode_frames;
+        self.lives = saved.lives;
+        self.started = saved.started;
+        Ok(())
     }
 
     fn describe(&self) -> String {
@@ -542,6 +627,44 @@ mod tests {
         // Reseeding an instance that has already played replays the same episode too.
         assert_eq!(ra, rollout(&mut a, 11, 500));
         assert_ne!(ra, rollout(&mut b, 12, 500));
+    }
+
+    #[test]
+    fn a_restored_state_continues_the_same_episode() {
+        let cfg = EnvSection {
+            game: "breakout".into(),
+            ..EnvSection::default()
+        };
+        let mut a = AtariEnv::new(&cfg).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        a.reset(Some(3)).unwrap();
+        for _ in 0..40 {
+            a.step(&Action::Discrete(rng.random_range(0..4))).unwrap();
+        }
+        let saved = a.save_state().unwrap().unwrap();
+        let mut b = AtariEnv::new(&cfg).unwrap();
+        b.restore_state(&saved).unwrap();
+        assert_eq!(a.ale_frame_number(), b.ale_frame_number());
+        // Through a game over and the next episode's no-ops.
+        let mut resets = 0;
+        for i in 0..1500 {
+            let act = Action::Discrete(rng.random_range(0..4));
+            let (sa, sb) = (a.step(&act).unwrap(), b.step(&act).unwrap());
+            assert_eq!(sa, sb, "step {i}");
+            if sa.terminated || sa.truncated {
+                assert_eq!(a.reset(None).unwrap(), b.reset(None).unwrap());
+                resets += 1;
+            }
+        }
+        assert!(resets > 0, "no episode ended in 1500 random steps");
+        // Bit for bit, ALE's RNG included.
+        assert!(a.save_state().unwrap() == b.save_state().unwrap());
+        // Another game's state, or damaged bytes, are errors.
+        let mut pong = env("pong");
+        let err = pong.restore_state(&saved).unwrap_err().to_string();
+        assert!(err.contains("restored into"), "{err}");
+        assert!(b.restore_state(&saved[..8]).is_err());
+        assert!(b.restore_state(b"junk").is_err());
     }
 
     #[test]

@@ -10,6 +10,19 @@ use crate::config::CatchSection;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// Everything [`CatchEnv`] carries between steps, for [`Env::save_state`].
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedCatch {
+    cfg: CatchSection,
+    rng: ChaCha8Rng,
+    ball: (i32, i32),
+    drift: i32,
+    paddle_x: i32,
+    balls_left: u32,
+    t: u32,
+    started: bool,
+}
+
 const BALL_COLOUR: [u8; 3] = [255, 255, 255];
 const PADDLE_COLOUR: [u8; 3] = [255, 220, 0];
 
@@ -223,6 +236,40 @@ impl Env for CatchEnv {
         )
     }
 
+    fn save_state(&self) -> Result<Option<Vec<u8>>, EnvError> {
+        let saved = SavedCatch {
+            cfg: self.cfg.clone(),
+            rng: self.rng.clone(),
+            ball: self.ball,
+            drift: self.drift,
+            paddle_x: self.paddle_x,
+            balls_left: self.balls_left,
+            t: self.t,
+            started: self.started,
+        };
+        Ok(Some(
+            serde_json::to_vec(&saved).expect("catch state serialises"),
+        ))
+    }
+
+    fn restore_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
+        let s: SavedCatch = serde_json::from_slice(state)
+            .map_err(|e| EnvError::State(format!("not a catch state ({e})")))?;
+        if s.cfg != self.cfg {
+            return Err(EnvError::State(
+                "the catch state was saved with different env.catch settings".into(),
+            ));
+        }
+        self.rng = s.rng;
+        self.ball = s.ball;
+        self.drift = s.drift;
+        self.paddle_x = s.paddle_x;
+        self.balls_left = s.balls_left;
+        self.t = s.t;
+        self.started = s.started;
+        Ok(())
+    }
+
     fn object_masks(&self) -> Option<Vec<u8>> {
         let n = self.cfg.size as usize;
         let mut mask = vec![0u8; n * n];
@@ -299,6 +346,37 @@ mod tests {
                 _ => {}
             }
         }
+    }
+
+    #[test]
+    fn a_restored_state_continues_the_same_episode() {
+        let keys = CatchSection {
+            keys: true,
+            ..CatchSection::default()
+        };
+        let mut a = CatchEnv::new(&keys);
+        a.reset(Some(4)).unwrap();
+        for i in 0..7u64 {
+            a.step(&Action::MultiBinary(i % 3)).unwrap();
+        }
+        let saved = a.save_state().unwrap().unwrap();
+        let mut b = CatchEnv::new(&keys);
+        b.restore_state(&saved).unwrap();
+        // Through the end of the episode and into the next one (the random stream too).
+        for i in 0..300u64 {
+            let (sa, sb) = (
+                a.step(&Action::MultiBinary(i % 4)),
+                b.step(&Action::MultiBinary(i % 4)),
+            );
+            assert_eq!(sa.unwrap(), sb.unwrap(), "step {i}");
+            if !a.started {
+                assert_eq!(a.reset(None).unwrap(), b.reset(None).unwrap());
+            }
+        }
+        let mut other = CatchEnv::new(&CatchSection::default());
+        let err = other.restore_state(&saved).unwrap_err().to_string();
+        assert!(err.contains("different env.catch settings"), "{err}");
+        assert!(other.restore_state(b"{").is_err());
     }
 
     #[test]

@@ -141,6 +141,20 @@ pub trait Env {
     fn take_notes(&mut self) -> Vec<String> {
         Vec::new()
     }
+    /// The environment's whole state (emulator, random stream, episode counters) as bytes, so
+    /// a resumed run continues the same episode; `None` where it cannot be captured (a game on
+    /// another machine).
+    fn save_state(&self) -> Result<Option<Vec<u8>>, EnvError> {
+        Ok(None)
+    }
+    /// Restores what [`save_state`](Self::save_state) returned on an environment built from the
+    /// same config; the next `step` continues from there.
+    fn restore_state(&mut self, _state: &[u8]) -> Result<(), EnvError> {
+        Err(EnvError::State(format!(
+            "{} cannot restore a saved state",
+            self.describe()
+        )))
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -158,6 +172,8 @@ pub enum EnvError {
     InvalidAction { action: Action, space: ActionSpace },
     #[error("step called before reset")]
     NotReset,
+    #[error("saved environment state: {0}")]
+    State(String),
     #[error(transparent)]
     HollowKnight(#[from] hollow_knight::HollowKnightError),
 }

@@ -89,7 +89,7 @@ pub struct WorldModelStats {
 /// A head that only learned the average reward of an event scores a sign accuracy near the
 /// share of the commoner sign and an error near the rewards' spread; the actor learns nothing
 /// from it. This is the first thing to look at when a policy does not improve.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RewardProbe {
     /// Steps with a non-zero reward in the batch.
     pub events: usize,

@@ -86,7 +86,7 @@ pub struct ObjectModel {
     pub home: (f32, f32),
 }
 
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 struct Track {
     /// Seen in the previous frame.
     present: bool,
@@ -520,6 +520,23 @@ impl ObjectExtractor for BuiltinExtractor {
         }
     }
 
+    fn save_state(&self) -> Option<Vec<u8>> {
+        Some(serde_json::to_vec(&(&self.names, &self.tracks)).expect("tracks serialise"))
+    }
+
+    fn restore_state(&mut self, state: &[u8]) -> Result<(), ExtractError> {
+        let (names, tracks): (Vec<String>, Vec<Track>) = serde_json::from_slice(state)
+            .map_err(|e| ExtractError::State(format!("not a built-in extractor state ({e})")))?;
+        if names != self.names {
+            return Err(ExtractError::State(format!(
+                "tracks of objects {names:?}, this extractor tracks {:?}",
+                self.names
+            )));
+        }
+        self.tracks = tracks;
+        Ok(())
+    }
+
     fn extract(&mut self, frame: &Frame) -> Result<ObjectFrame, ExtractError> {
         if (frame.width, frame.height) != (self.width, self.height) {
             return Err(ExtractError::FrameSize {
@@ -736,6 +753,30 @@ mod tests {
             lx += 2;
             rx -= 2;
         }
+    }
+
+    #[test]
+    fn a_restored_state_tracks_on_as_the_original() {
+        let mut a = twins();
+        for t in 0..4 {
+            a.extract(&scene(&[(10 + 2 * t, 20), (50 - 2 * t, 20)]).0)
+                .unwrap();
+        }
+        let saved = a.save_state().unwrap();
+        let mut b = twins();
+        assert_ne!(b.tracks, a.tracks);
+        b.restore_state(&saved).unwrap();
+        assert_eq!(b.tracks, a.tracks);
+        for t in 4..9 {
+            let f = scene(&[(10 + 2 * t, 20), (50 - 2 * t, 20)]).0;
+            let (oa, ob) = (a.extract(&f).unwrap(), b.extract(&f).unwrap());
+            assert_eq!(oa.features, ob.features, "t={t}");
+            assert_eq!(oa.present, ob.present, "t={t}");
+        }
+        b.names[0] = "other".into();
+        let err = b.restore_state(&saved).unwrap_err().to_string();
+        assert!(err.contains("this extractor tracks"), "{err}");
+        assert!(b.restore_state(b"[1]").is_err());
     }
 
     #[test]

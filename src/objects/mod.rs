@@ -133,12 +133,27 @@ pub trait ObjectExtractor {
     fn take_timings(&mut self) -> Vec<(String, std::time::Duration, u64)> {
         Vec::new()
     }
+    /// The tracking state as bytes, so a resumed run continues the same episode; `None` where
+    /// it is not captured (the ONNX models' memory banks).
+    fn save_state(&self) -> Option<Vec<u8>> {
+        None
+    }
+    /// Restores what [`save_state`](Self::save_state) returned on an extractor built from the
+    /// same config.
+    fn restore_state(&mut self, _state: &[u8]) -> Result<(), ExtractError> {
+        Err(ExtractError::State(format!(
+            "{} cannot restore a saved state",
+            self.describe()
+        )))
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExtractError {
     #[error(transparent)]
     Onnx(#[from] onnx::OnnxError),
+    #[error("saved extractor state: {0}")]
+    State(String),
     #[error("frame is {got_w}x{got_h} (WxH) but the annotation set was made at {want_w}x{want_h}")]
     FrameSize {
         got_w: usize,

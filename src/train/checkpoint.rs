@@ -5,6 +5,8 @@
 //!   configs, the return normaliser and the RNG states;
 //! - `world_model.safetensors`, `agent.safetensors` (actor, critic, slow critic);
 //! - `world_model_optim.bpk`, `agent_optim.bpk` (Adam moments, burnpack);
+//! - `session.json`: the open episode, the environment's and the extractor's state and the
+//!   actor's history, so a resumed run continues the same episode ([`super::session`]);
 //! - `replay.json` and `replay-tail.bin`: the replay's index and its open chunk; the complete
 //!   chunks live in the run's `replay/` and are shared by checkpoints
 //!   ([`crate::replay::chunks`]), so a checkpoint costs what is new, not the buffer's capacity.
@@ -130,6 +132,8 @@ pub struct Saving<'a> {
     pub agent_optim: &'a burn::optim::ModuleOptimizer,
     /// The replay and the run's chunk store it is persisted into.
     pub replay: Option<(&'a crate::replay::ReplayBuffer, &'a mut ChunkStore)>,
+    /// The open episode and the environment's state ([`super::session`]).
+    pub session: Option<&'a super::session::Session>,
 }
 
 /// The run's chunk directory for a checkpoint directory `RUN/checkpoints/step-N`.
@@ -185,6 +189,11 @@ pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoin
     s.agent_optim
         .save(&p)
         .map_err(|e| corrupt(&p, e.to_string()))?;
+    if let Some(session) = s.session {
+        let p = tmp.join(super::session::SESSION_FILE);
+        let json = serde_json::to_vec(session).expect("a session serialises");
+        std::fs::write(&p, json).map_err(write_err(&p))?;
+    }
     let mut store = None;
     if let Some((replay, chunks)) = s.replay {
         chunks
@@ -352,6 +361,22 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
     Ok(meta)
 }
 
+/// The session of a checkpoint ([`super::session`]); `None` for checkpoints written before
+/// octorm saved one.
+pub fn load_session(ckpt: &Path) -> Result<Option<super::session::Session>, CheckpointError> {
+    let path = ckpt.join(super::session::SESSION_FILE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&path).map_err(read_err(&path))?;
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| CheckpointError::Corrupt {
+            path,
+            why: format!("not a session ({e})"),
+        })
+}
+
 /// The replay of a checkpoint: its chunks and tail (version 2) or `replay.bin` (version 1).
 pub fn load_replay(
     ckpt: &Path,
@@ -487,5 +512,52 @@ mod tests {
         );
         let (ha, hb) = (a.reward_logits(hidden.clone()), b.reward_logits(hidden));
         assert!(max_abs_diff(ha, hb) < 1e-5, "reward predictions differ");
+    }
+
+    /// Adam's moments survive the files: a model and optimiser rebuilt from them (new modules,
+    /// as a resumed process builds them) take the step the originals take, bit for bit.
+    #[test]
+    fn a_reloaded_optimiser_continues_its_moments() {
+        let device = Device::flex().autodiff();
+        device.seed(4);
+        let cfg = tiny_config(ModuleSelection::Objects);
+        let mut model = cfg.init(&device);
+        let mut optim = WorldModelOptimizer::new(&cfg);
+        for _ in 0..3 {
+            model = optim.step(model, &random_batch(&cfg, 2, 4, &device)).0;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let (w, o) = (dir.path().join("wm.safetensors"), dir.path().join("o.bpk"));
+        save_weights(&model, &w).unwrap();
+        optim.optimizer().save(&o).unwrap();
+        let mut loaded = cfg.init(&device);
+        load_weights(&mut loaded, &w).unwrap();
+        let mut loaded_optim = WorldModelOptimizer::new(&cfg);
+        loaded_optim.set_optimizer(load_optimizer(loaded_optim.optimizer().clone(), &o).unwrap());
+        // A fresh optimiser on the same weights: what a resume did before the ids were stable.
+        let mut restarted = cfg.init(&device);
+        load_weights(&mut restarted, &w).unwrap();
+        let mut fresh_optim = WorldModelOptimizer::new(&cfg);
+
+        let batch = random_batch(&cfg, 2, 4, &device);
+        // The same dropout masks for each step.
+        device.seed(5);
+        let a = optim.step(model, &batch).0.valid();
+        device.seed(5);
+        let b = loaded_optim.step(loaded, &batch).0.valid();
+        device.seed(5);
+        let c = fresh_optim.step(restarted, &batch).0.valid();
+        let probe = random_batch(&cfg, 2, 4, &Device::flex()).observation;
+        let logits = |m: &WorldModel| m.encode(&probe).objects.unwrap();
+        let (la, lb, lc) = (logits(&a), logits(&b), logits(&c));
+        assert_eq!(
+            max_abs_diff(la.clone(), lb),
+            0.0,
+            "the reloaded optimiser stepped differently"
+        );
+        assert!(
+            max_abs_diff(la, lc) > 0.0,
+            "a fresh optimiser should step differently"
+        );
     }
 }

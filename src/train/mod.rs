@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod run_dir;
+pub mod session;
 pub mod settings;
 
 use crate::agent::policy::PolicyKind;
@@ -24,6 +25,7 @@ use checkpoint::{Meta, Saving};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use run_dir::RunDir;
+use session::{Episode, Session};
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -87,6 +89,28 @@ impl Perception {
         self.extractor
             .as_ref()
             .map_or_else(|| "no object extractor".into(), |e| e.describe())
+    }
+
+    /// The extractor's tracking state (`None` without an extractor), or why it is not saved.
+    pub fn save_state(&self) -> Result<Option<Vec<u8>>, String> {
+        match &self.extractor {
+            None => Ok(None),
+            Some(e) => e.save_state().map(Some).ok_or_else(|| {
+                format!("the extractor does not save its memory ({})", e.describe())
+            }),
+        }
+    }
+
+    /// Restores [`save_state`](Self::save_state).
+    pub fn restore_state(&mut self, state: Option<&[u8]>) -> Result<(), String> {
+        match (&mut self.extractor, state) {
+            (None, None) => Ok(()),
+            (Some(e), Some(s)) => e.restore_state(s).map_err(|e| e.to_string()),
+            (Some(_), None) => Err("the session has no extractor state".into()),
+            (None, Some(_)) => {
+                Err("the session has an extractor state but the run no extractor".into())
+            }
+        }
     }
 
     pub fn perceive(&mut self, frame: &Frame) -> anyhow::Result<Perceived> {
@@ -346,6 +370,7 @@ pub fn train(
 
     // Fresh or resumed state.
     let (run_path, mut wm, mut wm_optim, mut agent, mut replay, mut chunks, mut meta);
+    let mut saved_session = None;
     if let Some(resume) = &opts.resume {
         let ckpt = checkpoint::resolve(resume)?;
         let m = checkpoint::load_meta(&ckpt)?;
@@ -371,6 +396,7 @@ pub fn train(
         a.normalizer = m.normalizer.clone();
         let (r, c) = checkpoint::load_replay(&ckpt, replay_cfg.clone())
             .with_context(|| format!("cannot load the replay of {}", ckpt.display()))?;
+        saved_session = checkpoint::load_session(&ckpt)?;
         run_path = resume_run_dir(resume, &ckpt);
         (wm, wm_optim, agent, replay, chunks, meta) = (w, o, a, r, c, m);
     } else {
@@ -380,6 +406,8 @@ pub fn train(
                 .run_root
                 .join(format!("{}-{}", opts.name, run_dir::timestamp()))
         });
+        // Seeded, so a run is reproducible from its config (a domain apart from the steps').
+        opts.device.seed(session::device_seed(t.seed, u64::MAX));
         wm = wm_cfg.init(&device);
         wm_optim = WorldModelOptimizer::new(&wm_cfg);
         agent = Agent::new(agent_cfg.clone(), &device);
@@ -423,12 +451,16 @@ pub fn train(
 
     let mut rng = meta.rng.clone();
     let mut last_ckpt: Option<PathBuf> = None;
-    // Seed the episode by the step count so a resumed run does not replay its first episode.
-    let mut frame = env.reset(Some(t.seed.wrapping_add(meta.env_steps)))?.frame;
-    perception.reset();
     let mut actor = Actor::new(t.env_context);
-    let (mut ep_return, mut ep_len, mut first) = (0f64, 0u64, true);
-    let mut recent: VecDeque<f64> = VecDeque::new();
+    let mut ep = open_episode(
+        saved_session,
+        env.as_mut(),
+        &mut perception,
+        &mut actor,
+        (t.seed, meta.env_steps),
+        &opts.device,
+        &mut rd,
+    )?;
     let bar = opts.progress_bar.then(|| {
         let b = indicatif::ProgressBar::new(t.total_steps);
         b.set_style(
@@ -446,7 +478,6 @@ pub fn train(
     // Seconds in the three parts of the train steps since the last log line.
     let mut part_time = [0f64; 3];
     let mut part_steps = 0u64;
-    let mut probes: Vec<RewardProbe> = Vec::new();
     let mut interrupted = false;
 
     while meta.env_steps < t.total_steps {
@@ -454,13 +485,17 @@ pub fn train(
             interrupted = true;
             break;
         }
+        // The device's random stream cannot be saved, so it restarts at every step from the
+        // step's own seed: a run resumed at any step draws what the uncut run drew.
+        opts.device
+            .seed(session::device_seed(t.seed, meta.env_steps));
         // Act.
         let t0 = Instant::now();
-        let perceived = perception.perceive(&frame)?;
+        let perceived = perception.perceive(&ep.frame)?;
         let warm = replay.len() as u64 >= t.warmup_steps.max(t.batch_length as u64);
         let wm_v = wm.valid();
         let obs = single_observation(&perceived, &wm_cfg, &opts.device);
-        let (action, latents) = if first {
+        let (action, latents) = if ep.first {
             // Every episode starts with NOOP (action 0 of the minimal set).
             (0, wm_v.encode(&obs).samples)
         } else if !warm || rng.random::<f64>() < t.epsilon {
@@ -481,38 +516,38 @@ pub fn train(
             reward: step.reward,
             terminated: step.terminated,
             life_lost: step.life_lost,
-            first,
+            first: ep.first,
         })?;
         act_time += t0.elapsed().as_secs_f64();
         meta.env_steps += 1;
-        ep_return += f64::from(step.reward);
-        ep_len += 1;
-        first = false;
-        frame = step.observation.frame;
-        let capped = ep_len >= t.max_episode_steps;
+        ep.ret += f64::from(step.reward);
+        ep.len += 1;
+        ep.first = false;
+        ep.frame = step.observation.frame;
+        let capped = ep.len >= t.max_episode_steps;
         if step.terminated || step.truncated || capped {
             meta.episodes += 1;
             rd.metrics(
                 meta.env_steps,
                 "episode",
                 &[
-                    ("episode/return", ep_return),
-                    ("episode/length", ep_len as f64),
+                    ("episode/return", ep.ret),
+                    ("episode/length", ep.len as f64),
                     ("episode/index", meta.episodes as f64),
                 ],
             );
-            recent.push_back(ep_return);
-            if recent.len() > 10 {
-                recent.pop_front();
+            ep.recent.push_back(ep.ret);
+            if ep.recent.len() > 10 {
+                ep.recent.pop_front();
             }
             rd.log(&format!(
-                "step {}: episode {} return {ep_return} length {ep_len}",
-                meta.env_steps, meta.episodes
+                "step {}: episode {} return {} length {}",
+                meta.env_steps, meta.episodes, ep.ret, ep.len
             ));
-            frame = env.reset(None)?.frame;
+            ep.frame = env.reset(None)?.frame;
             perception.reset();
             actor.clear();
-            (ep_return, ep_len, first) = (0.0, 0, true);
+            (ep.ret, ep.len, ep.first) = (0.0, 0, true);
         }
 
         // Train, honouring the train ratio over the run.
@@ -530,7 +565,7 @@ pub fn train(
             let (w, stats) = wm_optim.step(wm, &model_batch);
             wm = w;
             let t_wm = t1.elapsed().as_secs_f64();
-            probes.extend(stats.reward_probe);
+            ep.probes.extend(stats.reward_probe);
             if let Some(name) = finite(&stats.losses) {
                 bail!(non_finite(name, meta.env_steps, &last_ckpt));
             }
@@ -570,10 +605,10 @@ pub fn train(
                 values.push(("world_model/grad_norm", f64::from(stats.grad_norm)));
                 // Pooled over the train steps since the last log line: one batch holds few
                 // reward events.
-                if let Some(p) = RewardProbe::pool(&probes) {
+                if let Some(p) = RewardProbe::pool(&ep.probes) {
                     values.extend(p.to_scalars().iter().map(|(n, v)| (*n, f64::from(*v))));
                 }
-                probes.clear();
+                ep.probes.clear();
                 values.extend(ac.values.iter().map(|(n, v)| (*n, f64::from(*v))));
                 let elapsed = started.elapsed().as_secs_f64().max(1e-9);
                 values.push((
@@ -607,6 +642,7 @@ pub fn train(
         if meta.env_steps % t.checkpoint_every == 0 {
             meta.rng = rng.clone();
             meta.normalizer = agent.normalizer.clone();
+            let session = capture(env.as_ref(), &perception, &ep, &actor);
             last_ckpt = Some(save_checkpoint(
                 &rd,
                 &meta,
@@ -615,18 +651,19 @@ pub fn train(
                 &agent,
                 &replay,
                 &mut chunks,
+                &session,
             )?);
         }
         if meta.env_steps % config.logging.log_every.max(1) == 0 || bar.is_some() {
-            let mean = if recent.is_empty() {
+            let mean = if ep.recent.is_empty() {
                 f64::NAN
             } else {
-                recent.iter().sum::<f64>() / recent.len() as f64
+                ep.recent.iter().sum::<f64>() / ep.recent.len() as f64
             };
             let msg = format!(
                 "episodes {}  mean return (last {}) {mean:.2}  train steps {}",
                 meta.episodes,
-                recent.len(),
+                ep.recent.len(),
                 meta.train_steps
             );
             match &bar {
@@ -650,7 +687,17 @@ pub fn train(
     }
     meta.rng = rng.clone();
     meta.normalizer = agent.normalizer.clone();
-    let final_ckpt = save_checkpoint(&rd, &meta, &wm, &wm_optim, &agent, &replay, &mut chunks)?;
+    let session = capture(env.as_ref(), &perception, &ep, &actor);
+    let final_ckpt = save_checkpoint(
+        &rd,
+        &meta,
+        &wm,
+        &wm_optim,
+        &agent,
+        &replay,
+        &mut chunks,
+        &session,
+    )?;
     rd.log(&format!(
         "{} at step {}; checkpoint {}",
         if interrupted {
@@ -681,6 +728,7 @@ fn non_finite(name: &str, step: u64, last: &Option<PathBuf>) -> String {
     )
 }
 
+#[allow(clippy::too_many_arguments)]
 fn save_checkpoint(
     rd: &RunDir,
     meta: &Meta,
@@ -689,6 +737,7 @@ fn save_checkpoint(
     agent: &Agent,
     replay: &ReplayBuffer,
     chunks: &mut ChunkStore,
+    session: &Session,
 ) -> anyhow::Result<PathBuf> {
     Ok(checkpoint::save(
         &rd.checkpoints(),
@@ -699,9 +748,93 @@ fn save_checkpoint(
             world_model_optim: wm_optim.optimizer(),
             agent_optim: agent.optim.optimizer(),
             replay: Some((replay, chunks)),
+            session: Some(session),
         },
         2,
     )?)
+}
+
+/// The loop's state for the checkpoint.
+fn capture(env: &dyn Env, perception: &Perception, ep: &Episode, actor: &Actor) -> Session {
+    let env_state = match env.save_state() {
+        Ok(Some(bytes)) => Ok(bytes),
+        Ok(None) => Err(format!(
+            "the environment cannot save its state ({})",
+            env.describe()
+        )),
+        Err(e) => Err(format!("the environment could not save its state: {e}")),
+    };
+    Session::capture(env_state, perception.save_state(), ep, actor)
+}
+
+/// The episode a run starts with: the saved one where the session can continue it, else a new
+/// one, seeded by the step count so a resumed run does not replay its first episode.
+fn open_episode(
+    saved: Option<Session>,
+    env: &mut dyn Env,
+    perception: &mut Perception,
+    actor: &mut Actor,
+    (seed, step): (u64, u64),
+    device: &Device,
+    rd: &mut RunDir,
+) -> anyhow::Result<Episode> {
+    let (mut recent, mut probes) = (VecDeque::new(), Vec::new());
+    if let Some(s) = saved {
+        match continue_session(&s, env, perception, device) {
+            Ok((ep, history)) => {
+                actor.history = history.into();
+                rd.log(&format!(
+                    "resume at step {step}: the episode goes on from its step {}",
+                    ep.len
+                ));
+                return Ok(ep);
+            }
+            Err(why) => {
+                rd.log(&format!(
+                    "resume at step {step}: a new episode starts: {why}"
+                ));
+                recent = s.recent_returns.into_iter().collect();
+                probes = s.probes;
+            }
+        }
+    }
+    let frame = env.reset(Some(seed.wrapping_add(step)))?.frame;
+    perception.reset();
+    Ok(Episode {
+        frame,
+        ret: 0.0,
+        len: 0,
+        first: true,
+        recent,
+        probes,
+    })
+}
+
+fn continue_session(
+    s: &Session,
+    env: &mut dyn Env,
+    perception: &mut Perception,
+    device: &Device,
+) -> Result<(Episode, Vec<(Latents, i64)>), String> {
+    if let Some(why) = &s.unresumable {
+        return Err(why.clone());
+    }
+    let (ep, history) = s.episode(device)?;
+    if (ep.frame.width, ep.frame.height) != env.frame_size() {
+        return Err(format!(
+            "the saved frame is {}x{}, the environment's {:?}",
+            ep.frame.width,
+            ep.frame.height,
+            env.frame_size()
+        ));
+    }
+    let state = s
+        .env
+        .as_ref()
+        .ok_or("the session has no environment state")?;
+    env.restore_state(&state.0).map_err(|e| e.to_string())?;
+    perception.restore_state(s.extractor.as_ref().map(|h| h.0.as_slice()))?;
+    Ok((ep, history))
 }
 
 /// The run directory of a checkpoint given to `--resume`.

@@ -12,10 +12,16 @@ pub struct Run {
 }
 
 pub fn octorm_in(dir: &Path, args: &[&str]) -> Run {
+    octorm_env(dir, args, &[])
+}
+
+/// [`octorm_in`] with extra environment variables.
+pub fn octorm_env(dir: &Path, args: &[&str], vars: &[(&str, &str)]) -> Run {
     let out: Output = Command::new(env!("CARGO_BIN_EXE_octorm"))
         .args(args)
         .current_dir(dir)
         .env_remove("RUST_BACKTRACE")
+        .envs(vars.iter().copied())
         .output()
         .expect("run octorm");
     Run {
