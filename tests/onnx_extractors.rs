@@ -7,7 +7,7 @@
 
 mod common;
 
-use octorm::config::OnnxSection;
+use octorm::config::{OnnxProvider, OnnxSection};
 use octorm::objects::annotation::load_frame;
 use octorm::objects::cutie::CutieExtractor;
 use octorm::objects::sam2::Sam2Extractor;
@@ -107,6 +107,155 @@ fn sam2_host_reproduces_the_python_reference() {
         .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
     assert_eq!(e.feature_dim(), 16);
     check_against_golden(&mut e, "sam2");
+}
+
+/// Runs the host over the fixture sequence and returns, after each frame, how often its memory
+/// inputs had been rebuilt (`rebuilds`).
+fn rebuilds_per_frame<E: ObjectExtractor>(e: &mut E, rebuilds: impl Fn(&E) -> usize) -> Vec<usize> {
+    let dir = fixture();
+    let episodes: Episodes =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sequence/episodes.json")).unwrap())
+            .unwrap();
+    (0..40)
+        .map(|i| {
+            if episodes.reset_before.contains(&i) {
+                e.reset();
+            }
+            let frame = load_frame(&dir.join(format!("sequence/{i:05}.png"))).unwrap();
+            e.extract(&frame).unwrap();
+            rebuilds(e)
+        })
+        .collect()
+}
+
+/// The memory bank stays bound to `readout` between memory changes: a host that rebuilt it
+/// every frame (40 rebuilds) fails here.
+#[test]
+fn cutie_rebuilds_its_memory_bank_only_when_the_memory_changes() {
+    let set = annotations();
+    let mut e = CutieExtractor::new(&set, &fixture().join("cutie"), &OnnxSection::default())
+        .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
+    // The annotation frames are memorised when the extractor is built; the bank is built at
+    // the first readout.
+    assert_eq!(e.bank_rebuilds(), 0);
+    let got = rebuilds_per_frame(&mut e, CutieExtractor::bank_rebuilds);
+
+    // Expected from the schedule alone (mem_every 5 in the fixture's manifest): the first
+    // frame reads the prompt's bank; a frame 5 steps after the last memory frame joins the
+    // working memory, so the next frame rebuilds; so does the first frame after a reset that
+    // empties a non-empty working memory.
+    let episodes: Episodes = serde_json::from_str(
+        &std::fs::read_to_string(fixture().join("sequence/episodes.json")).unwrap(),
+    )
+    .unwrap();
+    let (mut expected, mut want) = (0, Vec::new());
+    let (mut changed, mut working, mut t, mut last_mem_t) = (true, 0, -1i64, 0i64);
+    for i in 0..40 {
+        if episodes.reset_before.contains(&i) {
+            (t, last_mem_t) = (-1, 0);
+            changed |= working > 0;
+            working = 0;
+        }
+        t += 1;
+        if changed {
+            expected += 1;
+            changed = false;
+        }
+        if t - last_mem_t >= 5 {
+            working += 1;
+            changed = true;
+            last_mem_t = t;
+        }
+        want.push(expected);
+    }
+    assert_eq!(got, want);
+    // The sequence memorises six frames and resets once with a non-empty working memory.
+    assert_eq!(got.last(), Some(&8));
+}
+
+/// Every SAM2 frame adds a memory, so the memory inputs are rebuilt once a frame, and only once.
+#[test]
+fn sam2_rebuilds_its_memory_inputs_once_a_frame() {
+    let set = annotations();
+    let mut e = Sam2Extractor::new(&set, &fixture().join("sam2"), &OnnxSection::default())
+        .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
+    let got = rebuilds_per_frame(&mut e, Sam2Extractor::memory_rebuilds);
+    assert_eq!(got, (1..=40).collect::<Vec<_>>());
+}
+
+/// `provider = "auto"` (the default) takes the CPU when the library has no CUDA provider, as
+/// the CPU-only wheel of `scripts/test.sh` has not, and says so; `"cuda"` is then an error
+/// that says how to get the provider, not a silent CPU run.
+#[test]
+fn the_provider_follows_the_runtime_library() {
+    let set = annotations();
+    let e = CutieExtractor::new(&set, &fixture().join("cutie"), &OnnxSection::default())
+        .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
+    let cpu = OnnxSection {
+        provider: OnnxProvider::Cpu,
+        ..OnnxSection::default()
+    };
+    let explicit = Sam2Extractor::new(&set, &fixture().join("sam2"), &cpu)
+        .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
+    assert!(
+        explicit.describe().ends_with(", provider cpu)"),
+        "{}",
+        explicit.describe()
+    );
+    // The extractor loaded the library, so its providers can be listed.
+    if <ort::ep::CUDA as ort::ep::ExecutionProvider>::is_available().unwrap() {
+        // A GPU build of ONNX Runtime: auto takes CUDA, or says why it fell back.
+        assert!(e.describe().contains("(auto"), "{}", e.describe());
+        eprintln!("the runtime library has a CUDA provider: {}", e.describe());
+        return;
+    }
+    assert!(
+        e.describe()
+            .ends_with(", provider cpu (auto: the ONNX Runtime library has no CUDA provider))"),
+        "{}",
+        e.describe()
+    );
+    let run = extract_with(
+        "cutie",
+        &fixture().join("cutie"),
+        &["--set", "objects.onnx.provider=cuda"],
+    );
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    assert!(
+        run.stderr.contains("has no CUDA execution provider")
+            && run.stderr.contains("pip install onnxruntime-gpu")
+            && run.stderr.contains("libonnxruntime"),
+        "{}",
+        run.stderr
+    );
+}
+
+/// A graph the manifest marks fp16 runs only on CUDA: on the CPU it is refused, naming the
+/// graph and the manifest.
+#[test]
+fn an_fp16_graph_is_refused_on_the_cpu() {
+    let tmp = export_copy("cutie");
+    let path = tmp.path().join("manifest.json");
+    let mut manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    manifest["precision"] = serde_json::json!({ "readout": "fp16" });
+    std::fs::write(&path, manifest.to_string()).unwrap();
+    let run = extract_with("cutie", tmp.path(), &["--set", "objects.onnx.provider=cpu"]);
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    assert!(
+        run.stderr.contains("manifest.json")
+            && run.stderr.contains("`readout` is marked fp16")
+            && run.stderr.contains("provider cpu"),
+        "{}",
+        run.stderr
+    );
+
+    // A precision for a graph the export does not have is a broken manifest (exit 2).
+    manifest["precision"] = serde_json::json!({ "readout_fp16": "fp16" });
+    std::fs::write(&path, manifest.to_string()).unwrap();
+    let run = extract_with("cutie", tmp.path(), &[]);
+    assert_eq!(run.code, 2, "{}", run.stderr);
+    assert!(run.stderr.contains("readout_fp16"), "{}", run.stderr);
 }
 
 fn error_chain(e: &dyn std::error::Error) -> String {

@@ -222,13 +222,17 @@ pub struct OnnxSection {
     pub provider: OnnxProvider,
 }
 
-/// Which ONNX Runtime execution provider runs the graphs.
+/// Which ONNX Runtime execution provider runs the graphs; the extractor's `describe()` line
+/// says which one it got.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum OnnxProvider {
+    /// CUDA when the runtime library has its provider (the `onnxruntime-gpu` wheel), else the
+    /// CPU; a CUDA provider that cannot start (no GPU) also falls back to the CPU, with a warning.
     #[default]
+    Auto,
     Cpu,
-    /// CUDA, when the runtime library was built with it (falls back to the CPU with a warning).
+    /// CUDA, or an error when the runtime library has no CUDA provider (never a silent CPU run).
     Cuda,
 }
 

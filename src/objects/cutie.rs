@@ -10,12 +10,18 @@
 //!
 //! Where upstream and OC-STORM differ from this host: OC-STORM runs Cutie under fp16 autocast;
 //! this host runs whatever precision the export has (fp32 unless exported otherwise).
+//!
+//! State lives in `ort` tensors between frames: the memory bank and the object-memory sums are
+//! built and bound to `readout` only when a frame joins or leaves the memory; sensory and the
+//! image features go from graph to graph without passing through host vectors (on CUDA, without
+//! leaving the GPU).
 
 use super::annotation::AnnotationSet;
-use super::onnx::{self, Dim, Graph, Manifest, OnnxError, Preprocess, f32_port};
+use super::onnx::{self, Backend, Dim, Graph, Manifest, OnnxError, Place, Preprocess, f32_port};
 use super::{ExtractError, ObjectExtractor, ObjectFrame};
 use crate::config::OnnxSection;
 use crate::env::Frame;
+use ort::value::Tensor;
 use serde::Deserialize;
 use std::collections::VecDeque;
 use std::path::Path;
@@ -45,30 +51,23 @@ pub struct CutieInference {
     pub top_k: usize,
 }
 
-/// One memorised frame: `key [Ck, hw]`, `shrinkage [hw]`, `value [K, Cv, hw]`.
-#[derive(Debug, Clone)]
+/// One memorised frame, on the host (the bank is concatenated there): `key [Ck, hw]`,
+/// `shrinkage [hw]`, `value [K, Cv, hw]` (a [`Place::Host`] output, kept as it came).
+#[derive(Debug)]
 struct MemoryFrame {
     key: Vec<f32>,
     shrinkage: Vec<f32>,
-    value: Vec<f32>,
+    value: Tensor<f32>,
 }
 
-/// The memory as the `readout` graph takes it, rebuilt only when a frame joins or leaves.
-#[derive(Debug, Default)]
-struct Bank {
-    key: Vec<f32>,
-    shrinkage: Vec<f32>,
-    value: Vec<f32>,
-    tokens: usize,
-}
-
+/// `encode_image`'s outputs, left where the graph put them.
 struct ImageFeatures {
-    f8: Vec<f32>,
-    f4: Vec<f32>,
-    pix_feat: Vec<f32>,
-    key: Vec<f32>,
-    shrinkage: Vec<f32>,
-    selection: Vec<f32>,
+    f8: Tensor<f32>,
+    f4: Tensor<f32>,
+    pix_feat: Tensor<f32>,
+    key: Tensor<f32>,
+    shrinkage: Tensor<f32>,
+    selection: Tensor<f32>,
 }
 
 pub struct CutieExtractor {
@@ -85,14 +84,17 @@ pub struct CutieExtractor {
     decode: Graph,
     permanent: Vec<MemoryFrame>,
     working: VecDeque<MemoryFrame>,
-    bank: Bank,
+    /// The bound bank (`mem_key`, `mem_shrinkage`, `mem_value`, `obj_memory`) no longer matches
+    /// the memory: rebuild and rebind it before the next readout.
     bank_stale: bool,
+    /// How often the bank was rebuilt, for tests.
+    bank_rebuilds: usize,
     /// `[K, Q, C + 1]` running sums.
     obj_memory: Vec<f32>,
     /// `[K, Cs, h, w]`.
-    sensory: Vec<f32>,
+    sensory: Tensor<f32>,
     /// `[K, H, W]` object probabilities of the previous frame.
-    last_mask: Vec<f32>,
+    last_mask: Tensor<f32>,
     t: i64,
     last_mem_t: i64,
     stagger: Vec<i64>,
@@ -193,7 +195,7 @@ impl CutieExtractor {
             return Err(bad("inference.mem_every must be at least 1".into()));
         }
         let k = set.names().len();
-        let env = onnx::environment(section)?;
+        let mut backend = Backend::new(section)?;
         let (h, w) = (rh / dims.stride, rw / dims.stride);
         let (ck, cv, cs, cp, c, q) = (
             dims.key,
@@ -214,8 +216,16 @@ impl CutieExtractor {
         let key = f32_port("key", &[Is(1), Is(ck), Is(h), Is(w)]);
         let sel = f32_port("selection", &[Is(1), Is(ck), Is(h), Is(w)]);
         let readout_port = f32_port("readout", &[Is(k), Is(c), Is(h), Is(w)]);
-        let load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
-            Graph::load(env, section, &manifest, model_dir, name, inputs, outputs)
+        let mut load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
+            Graph::load(
+                &mut backend,
+                section,
+                &manifest,
+                model_dir,
+                name,
+                inputs,
+                outputs,
+            )
         };
         let encode_image = load(
             "encode_image",
@@ -269,14 +279,15 @@ impl CutieExtractor {
             &[f32_port("logits", &[Is(k), Is(4 * h), Is(4 * w)]), sens_out],
         )?;
         let describe = format!(
-            "cutie ({}, {} objects, {}x{} input, {} annotation frames, mem every {}, {} working frames)",
+            "cutie ({}, {} objects, {}x{} input, {} annotation frames, mem every {}, {} working frames, {})",
             model_dir.display(),
             k,
             rh,
             rw,
             set.frames.len(),
             inference.mem_every,
-            inference.max_working_frames
+            inference.max_working_frames,
+            backend.describe()
         );
         let mut me = Self {
             names: set.names().to_vec(),
@@ -291,11 +302,11 @@ impl CutieExtractor {
             decode,
             permanent: Vec::new(),
             working: VecDeque::new(),
-            bank: Bank::default(),
             bank_stale: true,
+            bank_rebuilds: 0,
             obj_memory: vec![0.0; k * q * (c + 1)],
-            sensory: vec![0.0; k * cs * h * w],
-            last_mask: vec![0.0; k * rh * rw],
+            sensory: onnx::tensor(&[k, cs, h, w], vec![0.0; k * cs * h * w])?,
+            last_mask: onnx::tensor(&[k, rh, rw], vec![0.0; k * rh * rw])?,
             t: -1,
             last_mem_t: 0,
             stagger: stagger_set(inference.mem_every, inference.stagger_updates),
@@ -316,69 +327,71 @@ impl CutieExtractor {
         self.grid.0 * self.grid.1
     }
 
-    fn encode(&mut self, image: &[f32]) -> Result<ImageFeatures, OnnxError> {
-        let [rh, rw] = self.prep.resolution;
+    /// How often the memory bank was rebuilt and rebound to `readout`: once for the annotation
+    /// frames, then once after every frame that joins the working memory and after every reset
+    /// that empties it, never on the frames between.
+    pub fn bank_rebuilds(&self) -> usize {
+        self.bank_rebuilds
+    }
+
+    /// # Shapes
+    /// - `image`: `[1, 3, H, W]`
+    fn encode(&mut self, image: &Tensor<f32>) -> Result<ImageFeatures, OnnxError> {
         let (h, w) = self.grid;
         let (ck, cp) = (self.dims.key, self.dims.pixel);
         let [_, c8, c4] = self.dims.ms;
-        let mut out = self
-            .encode_image
-            .run(
-                vec![("image", onnx::view(&[1, 3, rh, rw], image)?)],
-                &[
-                    ("f8", &[1, c8, 2 * h, 2 * w]),
-                    ("f4", &[1, c4, 4 * h, 4 * w]),
-                    ("pix_feat", &[1, cp, h, w]),
-                    ("key", &[1, ck, h, w]),
-                    ("shrinkage", &[1, 1, h, w]),
-                    ("selection", &[1, ck, h, w]),
-                ],
-            )?
-            .into_iter();
-        let mut next = || out.next().unwrap_or_default();
+        let g = &mut self.encode_image;
+        g.bind("image", image)?;
+        let out = g.run(&[
+            ("f8", &[1, c8, 2 * h, 2 * w], Place::Device),
+            ("f4", &[1, c4, 4 * h, 4 * w], Place::Device),
+            ("pix_feat", &[1, cp, h, w], Place::Device),
+            ("key", &[1, ck, h, w], Place::Device),
+            ("shrinkage", &[1, 1, h, w], Place::Device),
+            ("selection", &[1, ck, h, w], Place::Device),
+        ])?;
+        let [f8, f4, pix_feat, key, shrinkage, selection]: [Tensor<f32>; 6] =
+            out.try_into().expect("six outputs asked for");
         Ok(ImageFeatures {
-            f8: next(),
-            f4: next(),
-            pix_feat: next(),
-            key: next(),
-            shrinkage: next(),
-            selection: next(),
+            f8,
+            f4,
+            pix_feat,
+            key,
+            shrinkage,
+            selection,
         })
     }
 
     /// Runs the mask encoder on `self.last_mask`; returns the memory frame and updates sensory
     /// and the object memory.
-    fn memorise(&mut self, image: &[f32], feats: &ImageFeatures) -> Result<MemoryFrame, OnnxError> {
-        let [rh, rw] = self.prep.resolution;
+    fn memorise(
+        &mut self,
+        image: &Tensor<f32>,
+        feats: &ImageFeatures,
+    ) -> Result<MemoryFrame, OnnxError> {
         let (h, w) = self.grid;
         let k = self.k();
         let d = self.dims;
-        let out = self.encode_mask.run(
-            vec![
-                ("image", onnx::view(&[1, 3, rh, rw], image)?),
-                (
-                    "pix_feat",
-                    onnx::view(&[1, d.pixel, h, w], &feats.pix_feat)?,
-                ),
-                ("sensory", onnx::view(&[k, d.sensory, h, w], &self.sensory)?),
-                ("masks", onnx::view(&[k, rh, rw], &self.last_mask)?),
-            ],
-            &[
-                ("value", &[k, d.value, h, w]),
-                ("sensory_out", &[k, d.sensory, h, w]),
-                ("summary", &[k, d.queries, d.embed + 1]),
-            ],
-        )?;
-        let [value, sensory, summary]: [Vec<f32>; 3] =
+        let g = &mut self.encode_mask;
+        g.bind("image", image)?;
+        g.bind("pix_feat", &feats.pix_feat)?;
+        g.bind("sensory", &self.sensory)?;
+        g.bind("masks", &self.last_mask)?;
+        let out = g.run(&[
+            ("value", &[k, d.value, h, w], Place::Host),
+            ("sensory_out", &[k, d.sensory, h, w], Place::Device),
+            ("summary", &[k, d.queries, d.embed + 1], Place::Host),
+        ])?;
+        let [value, sensory, summary]: [Tensor<f32>; 3] =
             out.try_into().expect("three outputs asked for");
         self.sensory = sensory;
-        for (m, s) in self.obj_memory.iter_mut().zip(&summary) {
+        for (m, s) in self.obj_memory.iter_mut().zip(onnx::host(&summary)?.iter()) {
             *m += s;
         }
         self.bank_stale = true;
         Ok(MemoryFrame {
-            key: feats.key.clone(),
-            shrinkage: feats.shrinkage.clone(),
+            key: onnx::host(&feats.key)?.into_owned(),
+            shrinkage: onnx::host(&feats.shrinkage)?.into_owned(),
             value,
         })
     }
@@ -387,14 +400,15 @@ impl CutieExtractor {
     fn prompt(&mut self, frame: &Frame, mask: &super::Mask) -> Result<(), OnnxError> {
         self.t += 1;
         let k = self.k();
-        let image = self.prep.image(frame);
-        let feats = self.encode(&image)?;
         let [rh, rw] = self.prep.resolution;
+        let image = onnx::tensor(&[1, 3, rh, rw], self.prep.image(frame))?;
+        let feats = self.encode(&image)?;
         let n = rh * rw;
         let onehot = self.prep.masks(mask, k);
         let mut probs = aggregate_logits(&onehot, k, n);
         softmax_classes(&mut probs, k + 1, n);
-        self.last_mask.copy_from_slice(&probs[n..]);
+        probs.drain(..n);
+        self.last_mask = onnx::tensor(&[k, rh, rw], probs)?;
         let mem = self.memorise(&image, &feats)?;
         self.permanent.push(mem);
         self.last_mem_t = self.t;
@@ -410,31 +424,38 @@ impl CutieExtractor {
         }
     }
 
-    /// Concatenates permanent and working memory along the token axis.
-    fn rebuild_bank(&mut self) {
+    /// Concatenates permanent and working memory along the token axis and binds the result, with
+    /// the object-memory sums, to `readout`, where it stays until the memory changes again.
+    fn rebuild_bank(&mut self) -> Result<(), OnnxError> {
         let hw = self.hw();
         let (ck, cv, k) = (self.dims.key, self.dims.value, self.k());
         let frames: Vec<&MemoryFrame> = self.permanent.iter().chain(&self.working).collect();
         let n = frames.len() * hw;
-        let bank = &mut self.bank;
-        bank.tokens = n;
-        bank.key.clear();
-        bank.key.resize(ck * n, 0.0);
-        bank.shrinkage.clear();
-        bank.value.clear();
-        bank.value.resize(k * cv * n, 0.0);
+        let mut key = vec![0.0f32; ck * n];
+        let mut shrinkage = Vec::with_capacity(n);
+        let mut value = vec![0.0f32; k * cv * n];
         for (fi, f) in frames.iter().enumerate() {
             for c in 0..ck {
-                bank.key[c * n + fi * hw..c * n + (fi + 1) * hw]
+                key[c * n + fi * hw..c * n + (fi + 1) * hw]
                     .copy_from_slice(&f.key[c * hw..(c + 1) * hw]);
             }
-            bank.shrinkage.extend_from_slice(&f.shrinkage);
+            shrinkage.extend_from_slice(&f.shrinkage);
+            let fv = onnx::host(&f.value)?;
             for row in 0..k * cv {
-                bank.value[row * n + fi * hw..row * n + (fi + 1) * hw]
-                    .copy_from_slice(&f.value[row * hw..(row + 1) * hw]);
+                value[row * n + fi * hw..row * n + (fi + 1) * hw]
+                    .copy_from_slice(&fv[row * hw..(row + 1) * hw]);
             }
         }
+        let d = self.dims;
+        let obj_memory = onnx::tensor(&[k, d.queries, d.embed + 1], self.obj_memory.clone())?;
+        let g = &mut self.readout;
+        g.bind("mem_key", &onnx::tensor(&[ck, n], key)?)?;
+        g.bind("mem_shrinkage", &onnx::tensor(&[1, n], shrinkage)?)?;
+        g.bind("mem_value", &onnx::tensor(&[k, cv, n], value)?)?;
+        g.bind("obj_memory", &obj_memory)?;
         self.bank_stale = false;
+        self.bank_rebuilds += 1;
+        Ok(())
     }
 
     /// Object probabilities `[K + 1, H, W]` from the decoder's stride-4 logits.
@@ -468,69 +489,41 @@ impl CutieExtractor {
         let dims = self.dims;
         let (h, w) = self.grid;
         let [rh, rw] = self.prep.resolution;
-        let image = self.prep.image(frame);
+        let image = onnx::tensor(&[1, 3, rh, rw], self.prep.image(frame))?;
         let feats = self.encode(&image)?;
         if self.bank_stale {
-            self.rebuild_bank();
+            self.rebuild_bank()?;
         }
-        let n = self.bank.tokens;
-        let out = self.readout.run(
-            vec![
-                ("key", onnx::view(&[1, dims.key, h, w], &feats.key)?),
-                (
-                    "selection",
-                    onnx::view(&[1, dims.key, h, w], &feats.selection)?,
-                ),
-                ("mem_key", onnx::view(&[dims.key, n], &self.bank.key)?),
-                ("mem_shrinkage", onnx::view(&[1, n], &self.bank.shrinkage)?),
-                (
-                    "mem_value",
-                    onnx::view(&[k, dims.value, n], &self.bank.value)?,
-                ),
-                (
-                    "pix_feat",
-                    onnx::view(&[1, dims.pixel, h, w], &feats.pix_feat)?,
-                ),
-                (
-                    "sensory",
-                    onnx::view(&[k, dims.sensory, h, w], &self.sensory)?,
-                ),
-                ("last_mask", onnx::view(&[k, rh, rw], &self.last_mask)?),
-                (
-                    "obj_memory",
-                    onnx::view(&[k, dims.queries, dims.embed + 1], &self.obj_memory)?,
-                ),
-            ],
-            &[
-                ("readout", &[k, dims.embed, h, w]),
-                ("query", &[k, dims.queries, dims.embed]),
-                ("fg_pixels", &[k]),
-            ],
-        )?;
-        let [readout, query, fg]: [Vec<f32>; 3] = out.try_into().expect("three outputs");
+        // The bank and object memory are bound already; only this frame's tensors are bound here.
+        let g = &mut self.readout;
+        g.bind("key", &feats.key)?;
+        g.bind("selection", &feats.selection)?;
+        g.bind("pix_feat", &feats.pix_feat)?;
+        g.bind("sensory", &self.sensory)?;
+        g.bind("last_mask", &self.last_mask)?;
+        let out = g.run(&[
+            ("readout", &[k, dims.embed, h, w], Place::Device),
+            ("query", &[k, dims.queries, dims.embed], Place::Host),
+            ("fg_pixels", &[k], Place::Host),
+        ])?;
+        let [readout, query, fg]: [Tensor<f32>; 3] = out.try_into().expect("three outputs");
 
-        let out = self.decode.run(
-            vec![
-                ("f8", onnx::view(&[1, dims.ms[1], 2 * h, 2 * w], &feats.f8)?),
-                ("f4", onnx::view(&[1, dims.ms[2], 4 * h, 4 * w], &feats.f4)?),
-                ("readout", onnx::view(&[k, dims.embed, h, w], &readout)?),
-                (
-                    "sensory",
-                    onnx::view(&[k, dims.sensory, h, w], &self.sensory)?,
-                ),
-            ],
-            &[
-                ("logits", &[k, 4 * h, 4 * w]),
-                ("sensory_out", &[k, dims.sensory, h, w]),
-            ],
-        )?;
-        let [logits, sensory]: [Vec<f32>; 2] = out.try_into().expect("two outputs");
+        let g = &mut self.decode;
+        g.bind("f8", &feats.f8)?;
+        g.bind("f4", &feats.f4)?;
+        g.bind("readout", &readout)?;
+        g.bind("sensory", &self.sensory)?;
+        let out = g.run(&[
+            ("logits", &[k, 4 * h, 4 * w], Place::Host),
+            ("sensory_out", &[k, dims.sensory, h, w], Place::Device),
+        ])?;
+        let [logits, sensory]: [Tensor<f32>; 2] = out.try_into().expect("two outputs");
         if self.stagger.contains(&d) {
             self.sensory = sensory;
         }
-        let probs = self.probabilities(&logits);
+        let probs = self.probabilities(&onnx::host(&logits)?);
         let px = rh * rw;
-        self.last_mask.copy_from_slice(&probs[px..]);
+        self.last_mask = onnx::tensor(&[k, rh, rw], probs[px..].to_vec())?;
         if d >= self.inference.mem_every as i64 {
             let mem = self.memorise(&image, &feats)?;
             self.working.push_back(mem);
@@ -542,6 +535,7 @@ impl CutieExtractor {
 
         let mut objs = ObjectFrame::new(k, self.feature_dim);
         let per = dims.queries * dims.embed;
+        let (query, fg) = (onnx::host(&query)?, onnx::host(&fg)?);
         for o in 0..k {
             if fg[o] > 0.0 {
                 objs.present[o] = true;

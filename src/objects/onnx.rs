@@ -5,12 +5,21 @@
 //! ONNX Runtime is loaded at run time (`ort`'s `load-dynamic`), never downloaded at build time:
 //! the library comes from `objects.onnx.library`, `ORT_DYLIB_PATH`, the project's `.venv` (which
 //! `scripts/test.sh` makes) or the `onnxruntime` wheel of `python3`.
+//!
+//! Every graph runs through an ONNX Runtime IO binding, on the CPU provider as on CUDA, so the
+//! tests exercise the path a GPU takes. Inputs stay bound between calls: a host rebinds only what
+//! changed (the memory bank only when a frame joins or leaves it), and on CUDA a bound host tensor
+//! is copied to the GPU once, when it is bound. Outputs are `ort` tensors, placed where their
+//! reader is: [`Place::Device`] for those that only feed another graph (on CUDA they never leave
+//! the GPU), [`Place::Host`] for those the host reads.
 
 use crate::config::{OnnxProvider, OnnxSection};
 use crate::env::Frame;
 use ort::environment::Environment;
-use ort::session::{Session, SessionInputValue, SessionOutputs};
-use ort::value::{TensorElementType, TensorRef, ValueType};
+use ort::ep::ExecutionProvider;
+use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
+use ort::session::{IoBinding, Session, SessionOutputs};
+use ort::value::{Tensor, TensorElementType, TensorValueType, Value, ValueType, ValueTypeMarker};
 use serde::Deserialize;
 use std::borrow::Cow;
 use std::collections::BTreeMap;
@@ -46,6 +55,23 @@ pub enum OnnxError {
         tensor: String,
         expected: String,
         found: String,
+    },
+    #[error(
+        "objects.onnx.provider = \"cuda\", but the ONNX Runtime library {} has no CUDA execution provider; \
+         install the GPU build (`python3 -m pip install onnxruntime-gpu`, which needs CUDA and cuDNN) and point \
+         objects.onnx.library or ORT_DYLIB_PATH at its libonnxruntime.so, or set objects.onnx.provider = \"auto\" or \"cpu\"",
+        library.display()
+    )]
+    NoCuda { library: PathBuf },
+    #[error(
+        "{}: graph `{graph}` is marked fp16 (`precision`), which this host runs only on the CUDA provider, \
+         and the graphs run on the CPU ({chosen}); use an fp32 export here",
+        path.display()
+    )]
+    Fp16OnCpu {
+        path: PathBuf,
+        graph: String,
+        chosen: String,
     },
     #[error("graph `{graph}` failed: {message}")]
     Run { graph: String, message: String },
@@ -125,8 +151,11 @@ fn python_onnxruntime_dir() -> Option<PathBuf> {
 
 static RUNTIME: OnceLock<Result<(PathBuf, Environment), String>> = OnceLock::new();
 
-/// The process's ONNX Runtime environment, loading the library on first use.
-pub fn environment(section: &OnnxSection) -> Result<&'static Environment, OnnxError> {
+/// The process's ONNX Runtime environment and the library it was loaded from, loading the
+/// library on first use.
+pub fn environment(
+    section: &OnnxSection,
+) -> Result<(&'static Path, &'static Environment), OnnxError> {
     let candidates = library_candidates(section);
     let Some(path) = candidates.iter().find(|p| p.is_file()).cloned() else {
         let tried = if candidates.is_empty() {
@@ -149,7 +178,7 @@ pub fn environment(section: &OnnxSection) -> Result<&'static Environment, OnnxEr
         Ok((path.clone(), env))
     });
     match loaded {
-        Ok((at, env)) if *at == path => Ok(env),
+        Ok((at, env)) if *at == path => Ok((at.as_path(), env)),
         Ok((at, _)) => Err(OnnxError::OtherRuntime {
             loaded: at.clone(),
             wanted: path,
@@ -161,6 +190,115 @@ pub fn environment(section: &OnnxSection) -> Result<&'static Environment, OnnxEr
     }
 }
 
+/// The execution provider that runs an extractor's graphs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Provider {
+    Cpu,
+    Cuda,
+}
+
+/// The loaded runtime and the provider chosen for one extractor (`objects.onnx.provider`), which
+/// every graph of the extractor is loaded with.
+#[derive(Debug)]
+pub struct Backend {
+    env: &'static Environment,
+    provider: Provider,
+    /// For `"auto"`: why the provider was chosen; `None` when the config named it.
+    auto: Option<String>,
+}
+
+impl Backend {
+    /// Loads the runtime library and resolves `objects.onnx.provider`: `"auto"` takes CUDA when
+    /// the library has its provider, `"cuda"` without it is an error rather than a silent CPU run.
+    pub fn new(section: &OnnxSection) -> Result<Self, OnnxError> {
+        let (library, env) = environment(section)?;
+        // Whether the library was built with the provider, not whether a GPU answers; a failure
+        // of the latter shows when the first graph is loaded.
+        let cuda = ort::ep::CUDA::is_available().map_err(|e| OnnxError::Runtime {
+            path: library.to_path_buf(),
+            message: format!("cannot list its execution providers: {e}"),
+        })?;
+        let (provider, auto) = match (section.provider, cuda) {
+            (OnnxProvider::Cpu, _) => (Provider::Cpu, None),
+            (OnnxProvider::Cuda, true) => (Provider::Cuda, None),
+            (OnnxProvider::Cuda, false) => {
+                return Err(OnnxError::NoCuda {
+                    library: library.to_path_buf(),
+                });
+            }
+            (OnnxProvider::Auto, true) => (Provider::Cuda, Some("auto".to_string())),
+            (OnnxProvider::Auto, false) => (
+                Provider::Cpu,
+                Some("auto: the ONNX Runtime library has no CUDA provider".to_string()),
+            ),
+        };
+        Ok(Self {
+            env,
+            provider,
+            auto,
+        })
+    }
+
+    /// The provider and how it was chosen, for an extractor's `describe()` line:
+    /// `provider cpu (auto: ...)`.
+    pub fn describe(&self) -> String {
+        let name = match self.provider {
+            Provider::Cpu => "cpu",
+            Provider::Cuda => "cuda",
+        };
+        match &self.auto {
+            Some(why) => format!("provider {name} ({why})"),
+            None => format!("provider {name}"),
+        }
+    }
+
+    /// A session for the graph at `path` on the chosen provider. Under `"auto"`, a CUDA provider
+    /// that the library has but cannot start (no GPU, no CUDA libraries) falls back to the CPU for
+    /// this and every later graph, with a warning, so `"auto"` is never worse than `"cpu"`.
+    fn session(&mut self, section: &OnnxSection, path: &Path) -> Result<Session, OnnxError> {
+        let graph_err = |message: String| OnnxError::Graph {
+            path: path.to_path_buf(),
+            message,
+        };
+        let build = |provider: Provider| -> Result<Session, String> {
+            let mut builder = Session::builder(self.env).map_err(|e| e.to_string())?;
+            if section.threads > 0 {
+                builder = builder
+                    .with_intra_threads(section.threads)
+                    .map_err(|e| e.to_string())?;
+            }
+            if provider == Provider::Cuda {
+                builder = builder
+                    .with_execution_providers([ort::ep::CUDA::default().build().error_on_failure()])
+                    .map_err(|e| format!("cannot start the CUDA provider: {e}"))?;
+            }
+            builder.commit_from_file(path).map_err(|e| e.to_string())
+        };
+        match build(self.provider) {
+            Ok(session) => Ok(session),
+            Err(message) if self.provider == Provider::Cuda && self.auto.is_some() => {
+                tracing::warn!(
+                    "{}: the CUDA provider failed ({message}); running the graphs on the CPU",
+                    path.display()
+                );
+                self.provider = Provider::Cpu;
+                self.auto = Some(format!("auto: the CUDA provider failed: {message}"));
+                build(Provider::Cpu).map_err(graph_err)
+            }
+            Err(message) => Err(graph_err(message)),
+        }
+    }
+}
+
+/// Where a graph output is put.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Place {
+    /// The provider's own memory (the GPU's on CUDA): outputs that only feed another graph.
+    Device,
+    /// CPU memory: outputs the host reads (features, logits, scores).
+    Host,
+}
+
 /// How frames are resized to the manifest's `frame` size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -168,6 +306,17 @@ pub enum ResizeMode {
     Nearest,
     /// Half-pixel centres, edge-clamped, no antialiasing (PyTorch's `align_corners=False`).
     Bilinear,
+}
+
+/// The precision a graph computes in. Either way its inputs and outputs are float32, as the
+/// contract says: an fp16 export casts at its edges, so the host, its memory bank and the checks
+/// are the same for both.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    #[default]
+    Fp32,
+    Fp16,
 }
 
 /// `manifest.json` of an export folder (`models/README.md`).
@@ -184,6 +333,9 @@ pub struct Manifest {
     pub feature_dim: usize,
     pub k_range: [usize; 2],
     pub graphs: BTreeMap<String, String>,
+    /// Graphs that compute in float16 (`"fp16"`); a graph not named here is fp32.
+    #[serde(default)]
+    pub precision: BTreeMap<String, Precision>,
     pub dims: serde_json::Value,
     pub inference: serde_json::Value,
     #[serde(default)]
@@ -224,7 +376,17 @@ impl Manifest {
         if m.feature_dim == 0 {
             return Err(err("feature_dim is 0".into()));
         }
+        if let Some(name) = m.precision.keys().find(|n| !m.graphs.contains_key(*n)) {
+            return Err(err(format!(
+                "precision names `{name}`, which is not one of the graphs"
+            )));
+        }
         Ok(m)
+    }
+
+    /// The precision of graph `name` (fp32 unless the manifest says otherwise).
+    pub fn precision(&self, name: &str) -> Precision {
+        self.precision.get(name).copied().unwrap_or_default()
     }
 
     /// The `dims` or `inference` block as a model's own typed struct.
@@ -316,12 +478,17 @@ fn describe_dims(dims: &[Dim]) -> String {
     format!("[{}]", d.join(", "))
 }
 
-/// A loaded graph, checked against its contract.
+/// A loaded graph, checked against its contract, with its IO binding.
 pub struct Graph {
     pub name: &'static str,
     pub path: PathBuf,
     session: Session,
-    /// Time spent in `run` and the number of calls, for `octorm bench extractor`.
+    /// Inputs stay bound between calls until rebound.
+    binding: IoBinding,
+    /// Where [`Place::Device`] and [`Place::Host`] outputs go.
+    device_memory: MemoryInfo<'static>,
+    host_memory: MemoryInfo<'static>,
+    /// Time spent binding and running, and the number of runs, for `octorm bench extractor`.
     pub busy: std::time::Duration,
     pub calls: u64,
 }
@@ -336,9 +503,10 @@ impl std::fmt::Debug for Graph {
 }
 
 impl Graph {
-    /// Loads graph `name` of the manifest and checks its inputs and outputs.
+    /// Loads graph `name` of the manifest on the backend's provider and checks its inputs and
+    /// outputs.
     pub fn load(
-        env: &Environment,
+        backend: &mut Backend,
         section: &OnnxSection,
         manifest: &Manifest,
         dir: &Path,
@@ -351,51 +519,98 @@ impl Graph {
             path: path.clone(),
             message,
         };
-        let mut builder = Session::builder(env).map_err(|e| graph_err(e.to_string()))?;
-        if section.threads > 0 {
-            builder = builder
-                .with_intra_threads(section.threads)
-                .map_err(|e| graph_err(e.to_string()))?;
-        }
-        if section.provider == OnnxProvider::Cuda {
-            builder = builder
-                .with_execution_providers([ort::ep::CUDA::default().build()])
-                .map_err(|e| graph_err(e.to_string()))?;
-        }
-        let session = builder
-            .commit_from_file(&path)
-            .map_err(|e| graph_err(e.to_string()))?;
+        // ONNX Runtime's CPU kernels are mostly float32 only, so an fp16 graph there would fail
+        // on its first half-precision node or be emulated slowly: refuse it up front.
+        let refuse_fp16 = |backend: &Backend| {
+            if manifest.precision(name) == Precision::Fp16 && backend.provider == Provider::Cpu {
+                return Err(OnnxError::Fp16OnCpu {
+                    path: dir.join("manifest.json"),
+                    graph: name.to_string(),
+                    chosen: backend.describe(),
+                });
+            }
+            Ok(())
+        };
+        refuse_fp16(backend)?;
+        let session = backend.session(section, &path)?;
+        // Under "auto" a CUDA provider that failed to start has left the graphs on the CPU.
+        refuse_fp16(backend)?;
         check_ports(&path, "input", session.inputs(), inputs)?;
         check_ports(&path, "output", session.outputs(), outputs)?;
+        let memory = |device| {
+            MemoryInfo::new(device, 0, AllocatorType::Device, MemoryType::Default)
+                .map_err(|e| graph_err(e.to_string()))
+        };
+        let host_memory = memory(AllocationDevice::CPU)?;
+        let device_memory = match backend.provider {
+            Provider::Cpu => memory(AllocationDevice::CPU)?,
+            Provider::Cuda => memory(AllocationDevice::CUDA)?,
+        };
+        let binding = session
+            .create_binding()
+            .map_err(|e| graph_err(e.to_string()))?;
         Ok(Self {
             name,
             path,
             session,
+            binding,
+            device_memory,
+            host_memory,
             busy: std::time::Duration::ZERO,
             calls: 0,
         })
     }
 
-    /// Runs the graph on `inputs` (by name) and copies out `outputs` (name and expected
-    /// shape), in that order.
+    /// Binds `value` to input `input` for this and every later [`Graph::run`] until it is
+    /// rebound. An owned tensor is not copied on the CPU; on CUDA a host tensor is copied to the
+    /// GPU here, once, and a device tensor not at all.
+    pub fn bind<T: ValueTypeMarker + ?Sized>(
+        &mut self,
+        input: &str,
+        value: &Value<T>,
+    ) -> Result<(), OnnxError> {
+        let started = std::time::Instant::now();
+        self.binding
+            .bind_input(input, value)
+            .map_err(|e| OnnxError::Run {
+                graph: self.name.to_string(),
+                message: format!("cannot bind input `{input}`: {e}"),
+            })?;
+        self.busy += started.elapsed();
+        Ok(())
+    }
+
+    /// Runs the graph on the bound inputs and returns `outputs` (name, expected shape, place),
+    /// in that order.
     pub fn run(
         &mut self,
-        inputs: Vec<(&'static str, SessionInputValue<'_>)>,
-        outputs: &[(&str, &[usize])],
-    ) -> Result<Vec<Vec<f32>>, OnnxError> {
-        let named: Vec<(Cow<'_, str>, SessionInputValue<'_>)> = inputs
-            .into_iter()
-            .map(|(n, v)| (Cow::Borrowed(n), v))
-            .collect();
+        outputs: &[(&str, &[usize], Place)],
+    ) -> Result<Vec<Tensor<f32>>, OnnxError> {
         let name = self.name;
-        let started = std::time::Instant::now();
-        let out = self.session.run(named).map_err(|e| OnnxError::Run {
+        let run_err = |message: String| OnnxError::Run {
             graph: name.to_string(),
-            message: e.to_string(),
-        })?;
+            message,
+        };
+        let started = std::time::Instant::now();
+        // Fresh output buffers on every run: a bound output is otherwise written in place by the
+        // next run, and the hosts keep outputs (sensory, memory) and feed them back as inputs.
+        self.binding.clear_outputs();
+        for (tensor, _, place) in outputs {
+            let memory = match place {
+                Place::Device => &self.device_memory,
+                Place::Host => &self.host_memory,
+            };
+            self.binding
+                .bind_output_to_device(*tensor, memory)
+                .map_err(|e| run_err(format!("cannot bind output `{tensor}`: {e}")))?;
+        }
+        let mut out = self
+            .session
+            .run_binding(&self.binding)
+            .map_err(|e| run_err(e.to_string()))?;
         let values = outputs
             .iter()
-            .map(|(tensor, shape)| take(name, &out, tensor, shape))
+            .map(|(tensor, shape, _)| take(name, &mut out, tensor, shape))
             .collect();
         self.busy += started.elapsed();
         self.calls += 1;
@@ -411,24 +626,23 @@ impl Graph {
     }
 }
 
-/// Copies output `tensor` of graph `graph` out of `outputs`, checking its shape.
+/// Takes output `tensor` of graph `graph` out of `outputs`, checking its shape.
 fn take(
     graph: &str,
-    outputs: &SessionOutputs<'_>,
+    outputs: &mut SessionOutputs<'_>,
     tensor: &str,
     expected: &[usize],
-) -> Result<Vec<f32>, OnnxError> {
+) -> Result<Tensor<f32>, OnnxError> {
     let run_err = |message: String| OnnxError::Run {
         graph: graph.to_string(),
         message,
     };
     let value = outputs
-        .get(tensor)
-        .ok_or_else(|| run_err(format!("no output `{tensor}`")))?;
-    let (shape, data) = value
-        .try_extract_tensor::<f32>()
+        .remove(tensor)
+        .ok_or_else(|| run_err(format!("no output `{tensor}`")))?
+        .downcast::<TensorValueType<f32>>()
         .map_err(|e| run_err(format!("{tensor}: {e}")))?;
-    let found: Vec<i64> = shape.iter().copied().collect();
+    let found: Vec<i64> = value.shape().iter().copied().collect();
     if found.len() != expected.len() || found.iter().zip(expected).any(|(&f, &e)| f != e as i64) {
         return Err(OnnxError::OutputShape {
             graph: graph.to_string(),
@@ -437,7 +651,7 @@ fn take(
             found,
         });
     }
-    Ok(data.to_vec())
+    Ok(value)
 }
 
 fn check_ports(
@@ -483,9 +697,14 @@ fn check_ports(
                 .iter()
                 .map(|&d| if d < 0 { "?".into() } else { d.to_string() })
                 .collect();
+            let hint = if *ty == TensorElementType::Float16 {
+                " (an fp16 export keeps float32 inputs and outputs; see `precision` in models/README.md)"
+            } else {
+                ""
+            };
             return Err(contract_err(
                 format!("{kind} `{}`", port.name),
-                format!("{:?} {}", port.elem, describe_dims(&port.dims)),
+                format!("{:?} {}{hint}", port.elem, describe_dims(&port.dims)),
                 format!("{ty:?} [{}]", shown.join(", ")),
             ));
         }
@@ -501,24 +720,36 @@ fn check_ports(
     Ok(())
 }
 
-/// A borrowed `f32` input tensor.
-pub fn view<'a>(shape: &[usize], data: &'a [f32]) -> Result<SessionInputValue<'a>, OnnxError> {
-    TensorRef::from_array_view((shape.to_vec(), data))
-        .map(SessionInputValue::from)
-        .map_err(|e| OnnxError::Run {
-            graph: "(input)".into(),
-            message: e.to_string(),
-        })
+/// An owned `f32` tensor on the CPU, taking `data` without a copy.
+pub fn tensor(shape: &[usize], data: Vec<f32>) -> Result<Tensor<f32>, OnnxError> {
+    Tensor::from_array((shape, data)).map_err(|e| OnnxError::Run {
+        graph: "(input)".into(),
+        message: e.to_string(),
+    })
 }
 
-/// A borrowed `i64` input tensor.
-pub fn view_i64<'a>(shape: &[usize], data: &'a [i64]) -> Result<SessionInputValue<'a>, OnnxError> {
-    TensorRef::from_array_view((shape.to_vec(), data))
-        .map(SessionInputValue::from)
-        .map_err(|e| OnnxError::Run {
-            graph: "(input)".into(),
-            message: e.to_string(),
-        })
+/// An owned `i64` tensor on the CPU, taking `data` without a copy.
+pub fn tensor_i64(shape: &[usize], data: Vec<i64>) -> Result<Tensor<i64>, OnnxError> {
+    Tensor::from_array((shape, data)).map_err(|e| OnnxError::Run {
+        graph: "(input)".into(),
+        message: e.to_string(),
+    })
+}
+
+/// The values of `t` on the host: borrowed where the CPU can read them (every tensor on the CPU
+/// provider, and [`Place::Host`] outputs), else copied off the device.
+pub fn host(t: &Tensor<f32>) -> Result<Cow<'_, [f32]>, OnnxError> {
+    let err = |e: ort::Error| OnnxError::Run {
+        graph: "(device copy)".into(),
+        message: e.to_string(),
+    };
+    if t.memory_info().is_cpu_accessible() {
+        return Ok(Cow::Borrowed(t.try_extract_tensor::<f32>().map_err(err)?.1));
+    }
+    let on_cpu = t.to(AllocationDevice::CPU, 0).map_err(err)?;
+    Ok(Cow::Owned(
+        on_cpu.try_extract_tensor::<f32>().map_err(err)?.1.to_vec(),
+    ))
 }
 
 /// Turns environment frames into graph images: resize to the manifest's `frame`, scale to

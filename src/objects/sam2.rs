@@ -8,12 +8,20 @@
 //! object is tracked independently (SAM2's per-object state), batched over K in every graph.
 //! The object feature is the 256-d object pointer, zero when the object-score logit is not
 //! positive. OC-STORM itself has no SAM2 extractor: this pairing is the paper's alternative.
+//!
+//! Every frame adds a memory, and every memory frame's temporal position moves one step back,
+//! so `memory_attention`'s memory and pointer inputs are rebuilt once a frame (and after a
+//! reset), and bound once; the frame's features go from graph to graph as `ort` tensors (on CUDA,
+//! without leaving the GPU).
 
 use super::annotation::AnnotationSet;
-use super::onnx::{self, Dim, Graph, Manifest, OnnxError, Preprocess, f32_port, i64_port};
+use super::onnx::{
+    self, Backend, Dim, Graph, Manifest, OnnxError, Place, Preprocess, f32_port, i64_port,
+};
 use super::{ExtractError, ObjectExtractor, ObjectFrame};
 use crate::config::OnnxSection;
 use crate::env::Frame;
+use ort::value::Tensor;
 use serde::Deserialize;
 use std::collections::VecDeque;
 use std::path::Path;
@@ -36,19 +44,21 @@ pub struct Sam2Inference {
     pub max_obj_ptrs: usize,
 }
 
-/// What one frame leaves in memory: `maskmem [K, Cm, h, w]`, `ptr [K, pointer]`.
-#[derive(Debug, Clone)]
+/// What one frame leaves in memory: `maskmem [K, Cm, h, w]`, `ptr [K, pointer]`, both
+/// [`Place::Host`] outputs kept as they came (the memory input is concatenated on the host).
+#[derive(Debug)]
 struct Memory {
-    maskmem: Vec<f32>,
-    ptr: Vec<f32>,
+    maskmem: Tensor<f32>,
+    ptr: Tensor<f32>,
     /// Frame index (annotation frames 0..n, then episode frames n..).
     index: i64,
 }
 
+/// `encode_image`'s outputs, left where the graph put them.
 struct ImageFeatures {
-    vision: Vec<f32>,
-    high_res_0: Vec<f32>,
-    high_res_1: Vec<f32>,
+    vision: Tensor<f32>,
+    high_res_0: Tensor<f32>,
+    high_res_1: Tensor<f32>,
 }
 
 pub struct Sam2Extractor {
@@ -67,6 +77,10 @@ pub struct Sam2Extractor {
     /// Newest last; at most `max_obj_ptrs - 1` frames (the memory reads the last
     /// `num_maskmem - 1` of them).
     recent: VecDeque<Memory>,
+    /// The memory inputs bound to `memory_attention` no longer match the memory.
+    memory_stale: bool,
+    /// How often they were rebuilt, for tests.
+    memory_rebuilds: usize,
     /// Index of the next frame.
     next_index: i64,
     describe: String,
@@ -117,7 +131,7 @@ impl Sam2Extractor {
             ));
         }
         let k = set.names().len();
-        let env = onnx::environment(section)?;
+        let mut backend = Backend::new(section)?;
         let (s, g) = (rh, rh / dims.stride);
         use Dim::{Any, Is};
         let vision = f32_port("vision_feat", &[Is(1), Is(dims.embed), Is(g), Is(g)]);
@@ -127,8 +141,16 @@ impl Sam2Extractor {
         let mask = f32_port("mask", &[Is(k), Is(s), Is(s)]);
         let ptr = f32_port("obj_ptr", &[Is(k), Is(dims.pointer)]);
         let score = f32_port("object_score", &[Is(k)]);
-        let load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
-            Graph::load(env, section, &manifest, model_dir, name, inputs, outputs)
+        let mut load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
+            Graph::load(
+                &mut backend,
+                section,
+                &manifest,
+                model_dir,
+                name,
+                inputs,
+                outputs,
+            )
         };
         let encode_image = load(
             "encode_image",
@@ -162,12 +184,13 @@ impl Sam2Extractor {
         )?;
         let prompt_graph = load("prompt", &[vision, hr0, hr1, mask], &[ptr])?;
         let describe = format!(
-            "sam2 ({}, {} objects, {s}x{s} input, {} conditioning frames, {} memory frames, {} pointers)",
+            "sam2 ({}, {} objects, {s}x{s} input, {} conditioning frames, {} memory frames, {} pointers, {})",
             model_dir.display(),
             k,
             set.frames.len(),
             inference.num_maskmem,
-            inference.max_obj_ptrs
+            inference.max_obj_ptrs,
+            backend.describe()
         );
         let mut me = Self {
             names: set.names().to_vec(),
@@ -183,6 +206,8 @@ impl Sam2Extractor {
             prompt_graph,
             conditioning: Vec::new(),
             recent: VecDeque::new(),
+            memory_stale: true,
+            memory_rebuilds: 0,
             next_index: 0,
             describe,
         };
@@ -197,18 +222,24 @@ impl Sam2Extractor {
         self.names.len()
     }
 
+    /// How often `memory_attention`'s memory and pointer inputs were rebuilt and rebound: once
+    /// per tracked frame, since each frame changes the memory (the previous frame's memory, the
+    /// prompt's or a reset), and never twice for one frame.
+    pub fn memory_rebuilds(&self) -> usize {
+        self.memory_rebuilds
+    }
+
     fn encode(&mut self, frame: &Frame) -> Result<ImageFeatures, OnnxError> {
         let (s, g, c) = (self.side, self.grid, self.dims.embed);
-        let image = self.prep.image(frame);
-        let out = self.encode_image.run(
-            vec![("image", onnx::view(&[1, 3, s, s], &image)?)],
-            &[
-                ("vision_feat", &[1, c, g, g]),
-                ("high_res_0", &[1, 32, 4 * g, 4 * g]),
-                ("high_res_1", &[1, 64, 2 * g, 2 * g]),
-            ],
-        )?;
-        let [vision, high_res_0, high_res_1]: [Vec<f32>; 3] =
+        let image = onnx::tensor(&[1, 3, s, s], self.prep.image(frame))?;
+        let graph = &mut self.encode_image;
+        graph.bind("image", &image)?;
+        let out = graph.run(&[
+            ("vision_feat", &[1, c, g, g], Place::Device),
+            ("high_res_0", &[1, 32, 4 * g, 4 * g], Place::Device),
+            ("high_res_1", &[1, 64, 2 * g, 2 * g], Place::Device),
+        ])?;
+        let [vision, high_res_0, high_res_1]: [Tensor<f32>; 3] =
             out.try_into().expect("three outputs");
         Ok(ImageFeatures {
             vision,
@@ -217,53 +248,32 @@ impl Sam2Extractor {
         })
     }
 
+    /// # Shapes
+    /// - `mask`: `[K, S, S]`, probabilities
+    /// - `score`: `[K]`
+    /// - returns `maskmem`: `[K, Cm, h, w]`
     fn memorise(
         &mut self,
         feats: &ImageFeatures,
-        mask: &[f32],
-        score: &[f32],
-    ) -> Result<Vec<f32>, OnnxError> {
-        let (s, g, k) = (self.side, self.grid, self.k());
+        mask: &Tensor<f32>,
+        score: &Tensor<f32>,
+    ) -> Result<Tensor<f32>, OnnxError> {
+        let (g, k) = (self.grid, self.k());
         let mem = self.dims.mem;
-        let out = self.encode_memory.run(
-            vec![
-                (
-                    "vision_feat",
-                    onnx::view(&[1, self.dims.embed, g, g], &feats.vision)?,
-                ),
-                ("mask", onnx::view(&[k, s, s], mask)?),
-                ("object_score", onnx::view(&[k], score)?),
-            ],
-            &[("maskmem", &[k, mem, g, g])],
-        )?;
-        Ok(out.into_iter().next().unwrap_or_default())
+        let graph = &mut self.encode_memory;
+        graph.bind("vision_feat", &feats.vision)?;
+        graph.bind("mask", mask)?;
+        graph.bind("object_score", score)?;
+        let out = graph.run(&[("maskmem", &[k, mem, g, g], Place::Host)])?;
+        self.memory_stale = true;
+        Ok(out.into_iter().next().expect("one output"))
     }
 
     /// One annotation frame: a conditioning frame with given masks.
     fn prompt(&mut self, frame: &Frame, mask: &super::Mask) -> Result<(), OnnxError> {
-        let (s, g, k) = (self.side, self.grid, self.k());
+        let (s, k) = (self.side, self.k());
         let feats = self.encode(frame)?;
         let masks = self.prep.masks(mask, k);
-        let pd = self.dims.pointer;
-        let out = self.prompt_graph.run(
-            vec![
-                (
-                    "vision_feat",
-                    onnx::view(&[1, self.dims.embed, g, g], &feats.vision)?,
-                ),
-                (
-                    "high_res_0",
-                    onnx::view(&[1, 32, 4 * g, 4 * g], &feats.high_res_0)?,
-                ),
-                (
-                    "high_res_1",
-                    onnx::view(&[1, 64, 2 * g, 2 * g], &feats.high_res_1)?,
-                ),
-                ("mask", onnx::view(&[k, s, s], &masks)?),
-            ],
-            &[("obj_ptr", &[k, pd])],
-        )?;
-        let ptr = out.into_iter().next().unwrap_or_default();
         let score: Vec<f32> = (0..k)
             .map(|o| {
                 if masks[o * s * s..(o + 1) * s * s].iter().any(|&v| v > 0.0) {
@@ -273,7 +283,16 @@ impl Sam2Extractor {
                 }
             })
             .collect();
-        let maskmem = self.memorise(&feats, &masks, &score)?;
+        let masks = onnx::tensor(&[k, s, s], masks)?;
+        let pd = self.dims.pointer;
+        let graph = &mut self.prompt_graph;
+        graph.bind("vision_feat", &feats.vision)?;
+        graph.bind("high_res_0", &feats.high_res_0)?;
+        graph.bind("high_res_1", &feats.high_res_1)?;
+        graph.bind("mask", &masks)?;
+        let out = graph.run(&[("obj_ptr", &[k, pd], Place::Host)])?;
+        let ptr = out.into_iter().next().expect("one output");
+        let maskmem = self.memorise(&feats, &masks, &onnx::tensor(&[k], score)?)?;
         self.conditioning.push(Memory {
             maskmem,
             ptr,
@@ -285,18 +304,16 @@ impl Sam2Extractor {
     fn reset_state(&mut self) {
         self.recent.clear();
         self.next_index = self.conditioning.len() as i64;
+        // The conditioning pointers' offsets count from the frame index, which starts over.
+        self.memory_stale = true;
     }
 
-    fn step(&mut self, frame: &Frame) -> Result<ObjectFrame, OnnxError> {
-        let (s, g, k) = (self.side, self.grid, self.k());
-        let (cm, pd, c) = (self.dims.mem, self.dims.pointer, self.dims.embed);
-        let index = self.next_index;
-        self.next_index += 1;
-        let feats = self.encode(frame)?;
-
-        // Memory frames: every conditioning frame, then the recent frames 1..num_maskmem-1
-        // steps back; pointers: every conditioning frame, then recent frames
-        // 1..max_obj_ptrs-1 steps back.
+    /// Binds `memory_attention`'s memory and pointer inputs for frame `index`: every
+    /// conditioning frame, then the recent frames 1..num_maskmem-1 steps back (memory) and
+    /// 1..max_obj_ptrs-1 steps back (pointers).
+    fn rebuild_memory(&mut self, index: i64) -> Result<(), OnnxError> {
+        let (g, k) = (self.grid, self.k());
+        let (cm, pd) = (self.dims.mem, self.dims.pointer);
         let cond_tpos = self.inference.num_maskmem as i64 - 1;
         let mut mem_frames: Vec<(&Memory, i64)> =
             self.conditioning.iter().map(|m| (m, cond_tpos)).collect();
@@ -317,65 +334,73 @@ impl Sam2Extractor {
         let (nm, np) = (mem_frames.len(), ptr_frames.len());
         let per_mem = cm * g * g;
         let mut memory = vec![0.0f32; k * nm * per_mem];
-        for o in 0..k {
-            for (j, (m, _)) in mem_frames.iter().enumerate() {
+        for (j, (m, _)) in mem_frames.iter().enumerate() {
+            let maskmem = onnx::host(&m.maskmem)?;
+            for o in 0..k {
                 memory[(o * nm + j) * per_mem..(o * nm + j + 1) * per_mem]
-                    .copy_from_slice(&m.maskmem[o * per_mem..(o + 1) * per_mem]);
+                    .copy_from_slice(&maskmem[o * per_mem..(o + 1) * per_mem]);
             }
         }
         let tpos: Vec<i64> = mem_frames.iter().map(|&(_, t)| t).collect();
         let mut ptrs = vec![0.0f32; k * np * pd];
-        for o in 0..k {
-            for (j, (m, _)) in ptr_frames.iter().enumerate() {
+        for (j, (m, _)) in ptr_frames.iter().enumerate() {
+            let ptr = onnx::host(&m.ptr)?;
+            for o in 0..k {
                 ptrs[(o * np + j) * pd..(o * np + j + 1) * pd]
-                    .copy_from_slice(&m.ptr[o * pd..(o + 1) * pd]);
+                    .copy_from_slice(&ptr[o * pd..(o + 1) * pd]);
             }
         }
         let offsets: Vec<i64> = ptr_frames.iter().map(|&(_, t)| t).collect();
+        let graph = &mut self.memory_attention;
+        graph.bind("memory", &onnx::tensor(&[k, nm, cm, g, g], memory)?)?;
+        graph.bind("memory_tpos", &onnx::tensor_i64(&[nm], tpos)?)?;
+        graph.bind("obj_ptrs", &onnx::tensor(&[k, np, pd], ptrs)?)?;
+        graph.bind("ptr_offsets", &onnx::tensor_i64(&[np], offsets)?)?;
+        self.memory_stale = false;
+        self.memory_rebuilds += 1;
+        Ok(())
+    }
 
-        let out = self.memory_attention.run(
-            vec![
-                ("vision_feat", onnx::view(&[1, c, g, g], &feats.vision)?),
-                ("memory", onnx::view(&[k, nm, cm, g, g], &memory)?),
-                ("memory_tpos", onnx::view_i64(&[nm], &tpos)?),
-                ("obj_ptrs", onnx::view(&[k, np, pd], &ptrs)?),
-                ("ptr_offsets", onnx::view_i64(&[np], &offsets)?),
-            ],
-            &[("fused_feat", &[k, c, g, g])],
-        )?;
-        let fused = out.into_iter().next().unwrap_or_default();
+    fn step(&mut self, frame: &Frame) -> Result<ObjectFrame, OnnxError> {
+        let (s, g, k) = (self.side, self.grid, self.k());
+        let (pd, c) = (self.dims.pointer, self.dims.embed);
+        let index = self.next_index;
+        self.next_index += 1;
+        let feats = self.encode(frame)?;
+        if self.memory_stale {
+            self.rebuild_memory(index)?;
+        }
 
-        let out = self.decode.run(
-            vec![
-                ("fused_feat", onnx::view(&[k, c, g, g], &fused)?),
-                (
-                    "high_res_0",
-                    onnx::view(&[1, 32, 4 * g, 4 * g], &feats.high_res_0)?,
-                ),
-                (
-                    "high_res_1",
-                    onnx::view(&[1, 64, 2 * g, 2 * g], &feats.high_res_1)?,
-                ),
-            ],
-            &[
-                ("mask_logits", &[k, 4 * g, 4 * g]),
-                ("obj_ptr", &[k, pd]),
-                ("object_score", &[k]),
-            ],
-        )?;
-        let [logits, ptr, score]: [Vec<f32>; 3] = out.try_into().expect("three outputs");
+        let graph = &mut self.memory_attention;
+        graph.bind("vision_feat", &feats.vision)?;
+        let out = graph.run(&[("fused_feat", &[k, c, g, g], Place::Device)])?;
+        let fused = out.into_iter().next().expect("one output");
+
+        let graph = &mut self.decode;
+        graph.bind("fused_feat", &fused)?;
+        graph.bind("high_res_0", &feats.high_res_0)?;
+        graph.bind("high_res_1", &feats.high_res_1)?;
+        let out = graph.run(&[
+            ("mask_logits", &[k, 4 * g, 4 * g], Place::Host),
+            ("obj_ptr", &[k, pd], Place::Host),
+            ("object_score", &[k], Place::Host),
+        ])?;
+        let [logits, ptr, score]: [Tensor<f32>; 3] = out.try_into().expect("three outputs");
 
         let low = 16 * g * g;
         let mut mask = vec![0.0f32; k * s * s];
-        for o in 0..k {
-            onnx::bilinear(
-                &logits[o * low..(o + 1) * low],
-                4 * g,
-                4 * g,
-                s,
-                s,
-                &mut mask[o * s * s..(o + 1) * s * s],
-            );
+        {
+            let logits = onnx::host(&logits)?;
+            for o in 0..k {
+                onnx::bilinear(
+                    &logits[o * low..(o + 1) * low],
+                    4 * g,
+                    4 * g,
+                    s,
+                    s,
+                    &mut mask[o * s * s..(o + 1) * s * s],
+                );
+            }
         }
         // Class maps for the overlay (background logit 0: an object owns a pixel where its
         // logit is positive and highest), taken before the sigmoid for memory.
@@ -384,22 +409,26 @@ impl Sam2Extractor {
         for v in &mut mask {
             *v = onnx::sigmoid(*v);
         }
+        let mask = onnx::tensor(&[k, s, s], mask)?;
         let maskmem = self.memorise(&feats, &mask, &score)?;
+
+        let mut objs = ObjectFrame::new(k, pd);
+        {
+            let (ptr, score) = (onnx::host(&ptr)?, onnx::host(&score)?);
+            for o in 0..k {
+                if score[o] > 0.0 {
+                    objs.present[o] = true;
+                    objs.features[o * pd..(o + 1) * pd].copy_from_slice(&ptr[o * pd..(o + 1) * pd]);
+                }
+            }
+        }
         self.recent.push_back(Memory {
             maskmem,
-            ptr: ptr.clone(),
+            ptr,
             index,
         });
         while self.recent.len() >= self.inference.max_obj_ptrs.max(self.inference.num_maskmem) {
             self.recent.pop_front();
-        }
-
-        let mut objs = ObjectFrame::new(k, pd);
-        for o in 0..k {
-            if score[o] > 0.0 {
-                objs.present[o] = true;
-                objs.features[o * pd..(o + 1) * pd].copy_from_slice(&ptr[o * pd..(o + 1) * pd]);
-            }
         }
         objs.set_mask(
             self.prep
