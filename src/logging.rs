@@ -62,8 +62,10 @@ pub fn init(verbosity: i8) {
         Ok(spec) if !spec.is_empty() => EnvFilter::new(spec),
         _ => EnvFilter::default().add_directive(level.into()),
     };
+    // Colours only for a terminal: a log captured to a file or a pipe stays plain text.
     let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_target(false)
         .without_time()
         .with_filter(stderr_filter);

@@ -359,6 +359,58 @@ fn nan_loss_stops_with_a_message() {
     assert!(run.stdout.contains("step-000000150"), "{}", run.stdout);
 }
 
+/// A checkpoint that cannot be written (here a file sits where its directory goes, as real an
+/// I/O error as a full disk) leaves the previous one as `latest`: at an interval the run warns
+/// and goes on, at the end it stops with a message naming the last good checkpoint.
+#[test]
+fn a_failed_checkpoint_write_keeps_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let rd = run_dir.to_str().unwrap();
+    ok(&octorm(&train_args(rd, "train.total_steps=150")));
+    let ckpts = run_dir.join("checkpoints");
+    for blocked in ["step-000000300", "step-000000450"] {
+        std::fs::write(ckpts.join(blocked), "in the way").unwrap();
+    }
+    let resume =
+        |total: &str| octorm(&["train", "--resume", rd, "--device", "flex", "--set", total]);
+    let run = resume("train.total_steps=450");
+    assert_eq!(
+        run.code, 1,
+        "stdout:\n{}\nstderr:\n{}",
+        run.stdout, run.stderr
+    );
+    assert!(
+        run.stderr
+            .contains("checkpoint at step 300 failed; training goes on"),
+        "{}",
+        run.stderr
+    );
+    assert!(
+        run.stderr
+            .contains("the final checkpoint at step 450 could not be written")
+            && run.stderr.contains("step-000000150"),
+        "{}",
+        run.stderr
+    );
+    let latest = std::fs::read_to_string(ckpts.join("latest")).unwrap();
+    assert_eq!(latest.trim(), "step-000000150");
+    let leftovers: Vec<_> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+    // The previous checkpoint still resumes once the way is clear.
+    for blocked in ["step-000000300", "step-000000450"] {
+        std::fs::remove_file(ckpts.join(blocked)).unwrap();
+    }
+    ok(&resume("train.total_steps=300"));
+    let latest = std::fs::read_to_string(ckpts.join("latest")).unwrap();
+    assert_eq!(latest.trim(), "step-000000300");
+}
+
 #[test]
 fn sigkill_during_a_checkpoint_keeps_the_previous_one() {
     let dir = tempfile::tempdir().unwrap();

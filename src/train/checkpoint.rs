@@ -164,7 +164,22 @@ pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoin
     let name = format!("step-{:09}", s.meta.env_steps);
     let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(write_err(&tmp))?;
+    let saved = write_checkpoint(dir, &name, &tmp, s, keep);
+    if saved.is_err() {
+        // A full disk is the likeliest cause: give back what the failed attempt took.
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    saved
+}
+
+fn write_checkpoint(
+    dir: &Path,
+    name: &str,
+    tmp: &Path,
+    s: Saving<'_>,
+    keep: usize,
+) -> Result<PathBuf, CheckpointError> {
+    std::fs::create_dir_all(tmp).map_err(write_err(tmp))?;
 
     let corrupt = |path: &Path, why: String| CheckpointError::Corrupt {
         path: path.to_path_buf(),
@@ -197,7 +212,7 @@ pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoin
     let mut store = None;
     if let Some((replay, chunks)) = s.replay {
         chunks
-            .save(replay, &tmp)
+            .save(replay, tmp)
             .map_err(|e| CheckpointError::Corrupt {
                 path: tmp.join(crate::replay::chunks::INDEX_FILE),
                 why: error_chain(&e),
@@ -207,7 +222,7 @@ pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoin
     // The file list, then meta.json, which covers itself.
     let mut meta = s.meta.clone();
     meta.files.clear();
-    let entries = std::fs::read_dir(&tmp).map_err(read_err(&tmp))?;
+    let entries = std::fs::read_dir(tmp).map_err(read_err(tmp))?;
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
         let bytes = std::fs::read(e.path()).map_err(read_err(&e.path()))?;
@@ -226,13 +241,13 @@ pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, Checkpoin
     json[at..at + 64].copy_from_slice(sum.as_bytes());
     let meta_path = tmp.join("meta.json");
     std::fs::write(&meta_path, json).map_err(write_err(&meta_path))?;
-    sync_dir(&tmp);
+    sync_dir(tmp);
 
-    let final_dir = dir.join(&name);
+    let final_dir = dir.join(name);
     let _ = std::fs::remove_dir_all(&final_dir);
-    std::fs::rename(&tmp, &final_dir).map_err(write_err(&final_dir))?;
+    std::fs::rename(tmp, &final_dir).map_err(write_err(&final_dir))?;
     let latest_tmp = dir.join(format!(".latest-{}", std::process::id()));
-    std::fs::write(&latest_tmp, &name).map_err(write_err(&latest_tmp))?;
+    std::fs::write(&latest_tmp, name).map_err(write_err(&latest_tmp))?;
     std::fs::rename(&latest_tmp, dir.join("latest")).map_err(write_err(&dir.join("latest")))?;
     sync_dir(dir);
     let kept = prune(dir, keep);

@@ -371,6 +371,7 @@ pub fn train(
     // Fresh or resumed state.
     let (run_path, mut wm, mut wm_optim, mut agent, mut replay, mut chunks, mut meta);
     let mut saved_session = None;
+    let mut resumed_from = None;
     if let Some(resume) = &opts.resume {
         let ckpt = checkpoint::resolve(resume)?;
         let m = checkpoint::load_meta(&ckpt)?;
@@ -397,6 +398,7 @@ pub fn train(
         let (r, c) = checkpoint::load_replay(&ckpt, replay_cfg.clone())
             .with_context(|| format!("cannot load the replay of {}", ckpt.display()))?;
         saved_session = checkpoint::load_session(&ckpt)?;
+        resumed_from = Some(ckpt.clone());
         run_path = resume_run_dir(resume, &ckpt);
         (wm, wm_optim, agent, replay, chunks, meta) = (w, o, a, r, c, m);
     } else {
@@ -450,7 +452,7 @@ pub fn train(
     ));
 
     let mut rng = meta.rng.clone();
-    let mut last_ckpt: Option<PathBuf> = None;
+    let mut last_ckpt: Option<PathBuf> = resumed_from;
     let mut actor = Actor::new(t.env_context);
     let mut ep = open_episode(
         saved_session,
@@ -643,7 +645,7 @@ pub fn train(
             meta.rng = rng.clone();
             meta.normalizer = agent.normalizer.clone();
             let session = capture(env.as_ref(), &perception, &ep, &actor);
-            last_ckpt = Some(save_checkpoint(
+            match save_checkpoint(
                 &rd,
                 &meta,
                 &wm,
@@ -652,7 +654,31 @@ pub fn train(
                 &replay,
                 &mut chunks,
                 &session,
-            )?);
+            ) {
+                Ok(p) => last_ckpt = Some(p),
+                // Training is in memory and the previous checkpoint intact: a full disk is no
+                // reason to lose the steps since, so go on and try again at the next interval
+                // (the final checkpoint's failure does stop the run).
+                Err(e) => {
+                    let next = if meta.env_steps >= t.total_steps {
+                        "the final one is tried next".to_string()
+                    } else {
+                        format!(
+                            "the next one is tried at step {}",
+                            (meta.env_steps + t.checkpoint_every).min(t.total_steps)
+                        )
+                    };
+                    let msg = format!(
+                        "checkpoint at step {} failed; training goes on, {next}{}: {e:#}",
+                        meta.env_steps,
+                        last_ckpt
+                            .as_ref()
+                            .map(|p| format!(" (the last good one is {})", p.display()))
+                            .unwrap_or_default()
+                    );
+                    rd.warn(&msg);
+                }
+            }
         }
         if meta.env_steps % config.logging.log_every.max(1) == 0 || bar.is_some() {
             let mean = if ep.recent.is_empty() {
@@ -697,7 +723,17 @@ pub fn train(
         &replay,
         &mut chunks,
         &session,
-    )?;
+    )
+    .with_context(|| {
+        format!(
+            "the final checkpoint at step {} could not be written; {}",
+            meta.env_steps,
+            match &last_ckpt {
+                Some(p) => format!("the last good checkpoint is {}", p.display()),
+                None => "no checkpoint was written before it".into(),
+            }
+        )
+    })?;
     rd.log(&format!(
         "{} at step {}; checkpoint {}",
         if interrupted {

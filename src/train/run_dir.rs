@@ -124,6 +124,16 @@ impl RunDir {
             let _ = self.log.flush();
         }
     }
+
+    /// [`log`](Self::log) at warning level (shown on the terminal unless `--quiet`).
+    pub fn warn(&mut self, line: &str) {
+        if tracing::dispatcher::has_been_set() {
+            tracing::warn!("{line}");
+        } else {
+            let _ = writeln!(self.log, "warning: {line}");
+            let _ = self.log.flush();
+        }
+    }
 }
 
 impl Drop for RunDir {
