@@ -82,6 +82,11 @@ impl DeviceChoice {
         }
     }
 
+    /// Whether the device computes on a GPU (what `objects.onnx.provider = "auto"` follows).
+    pub fn is_gpu(self) -> bool {
+        matches!(self.concrete(), Self::Cuda(_) | Self::Wgpu)
+    }
+
     /// Opens the device (without autodiff; training code calls `.autodiff()` on it).
     pub fn open(self) -> Result<Device, DeviceError> {
         let missing = |name| DeviceError::NotCompiled(name, compiled_backends().join(", "));

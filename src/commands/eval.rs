@@ -30,11 +30,12 @@ pub fn reference_scores(rom: &str) -> Option<(f64, f64)> {
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     let ckpt = checkpoint::resolve(&args.checkpoint)?;
     let meta = checkpoint::load_meta(&ckpt)?;
-    let cfg = config::parse(
+    let mut cfg = config::parse(
         &ckpt.join("meta.json").display().to_string(),
         &meta.config,
         &[],
     )?;
+    cfg.objects.onnx.gpu_device = Some(args.device.is_gpu());
     let device = args
         .device
         .open()

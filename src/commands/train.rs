@@ -47,6 +47,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         .device
         .open()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
+    let mut config = config;
+    config.objects.onnx.gpu_device = Some(args.device.is_gpu());
     let interrupted = Arc::new(AtomicBool::new(false));
     {
         let flag = interrupted.clone();

@@ -220,6 +220,12 @@ pub struct OnnxSection {
     /// Intra-op threads per graph; 0 lets ONNX Runtime choose (one per core).
     pub threads: usize,
     pub provider: OnnxProvider,
+    /// Whether the command's compute device (`--device`) is a GPU, for `provider = "auto"`; set
+    /// by `train` and `eval`, never read from a config. `None` (commands without `--device`:
+    /// `extract`, `bench extractor`): the extractor is the only computation, so `"auto"` takes
+    /// CUDA whenever the library has it.
+    #[serde(skip)]
+    pub gpu_device: Option<bool>,
 }
 
 /// Which ONNX Runtime execution provider runs the graphs; the extractor's `describe()` line
@@ -227,8 +233,10 @@ pub struct OnnxSection {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum OnnxProvider {
-    /// CUDA when the runtime library has its provider (the `onnxruntime-gpu` wheel), else the
-    /// CPU; a CUDA provider that cannot start (no GPU) also falls back to the CPU, with a warning.
+    /// CUDA when the runtime library has its provider (the `onnxruntime-gpu` wheel) and the
+    /// run's `--device` is a GPU (`cuda`, `wgpu`), else the CPU (so `--device flex` keeps every
+    /// computation on the CPU); a CUDA provider that cannot start (no GPU) also falls back to
+    /// the CPU, with a warning.
     #[default]
     Auto,
     Cpu,

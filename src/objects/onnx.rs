@@ -218,20 +218,10 @@ impl Backend {
             path: library.to_path_buf(),
             message: format!("cannot list its execution providers: {e}"),
         })?;
-        let (provider, auto) = match (section.provider, cuda) {
-            (OnnxProvider::Cpu, _) => (Provider::Cpu, None),
-            (OnnxProvider::Cuda, true) => (Provider::Cuda, None),
-            (OnnxProvider::Cuda, false) => {
-                return Err(OnnxError::NoCuda {
-                    library: library.to_path_buf(),
-                });
-            }
-            (OnnxProvider::Auto, true) => (Provider::Cuda, Some("auto".to_string())),
-            (OnnxProvider::Auto, false) => (
-                Provider::Cpu,
-                Some("auto: the ONNX Runtime library has no CUDA provider".to_string()),
-            ),
-        };
+        let (provider, auto) = choose_provider(section.provider, cuda, section.gpu_device)
+            .ok_or_else(|| OnnxError::NoCuda {
+                library: library.to_path_buf(),
+            })?;
         Ok(Self {
             env,
             provider,
@@ -286,6 +276,30 @@ impl Backend {
                 build(Provider::Cpu).map_err(graph_err)
             }
             Err(message) => Err(graph_err(message)),
+        }
+    }
+}
+
+/// The provider for `setting`, given whether the library has CUDA and whether the command's
+/// device is a GPU, with the reason under `"auto"`; `None` for `"cuda"` without CUDA.
+fn choose_provider(
+    setting: OnnxProvider,
+    cuda: bool,
+    gpu_device: Option<bool>,
+) -> Option<(Provider, Option<String>)> {
+    let auto = |p, why: &str| Some((p, Some(format!("auto: {why}"))));
+    match (setting, cuda, gpu_device) {
+        (OnnxProvider::Cpu, _, _) => Some((Provider::Cpu, None)),
+        (OnnxProvider::Cuda, true, _) => Some((Provider::Cuda, None)),
+        (OnnxProvider::Cuda, false, _) => None,
+        (OnnxProvider::Auto, false, _) => auto(
+            Provider::Cpu,
+            "the ONNX Runtime library has no CUDA provider",
+        ),
+        (OnnxProvider::Auto, true, Some(false)) => auto(Provider::Cpu, "the device is the CPU"),
+        (OnnxProvider::Auto, true, Some(true)) => auto(Provider::Cuda, "the device is a GPU"),
+        (OnnxProvider::Auto, true, None) => {
+            auto(Provider::Cuda, "the ONNX Runtime library has CUDA")
         }
     }
 }
@@ -903,6 +917,21 @@ pub fn sigmoid(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn auto_follows_the_library_and_the_device() {
+        use OnnxProvider::{Auto, Cpu, Cuda};
+        let got = |s, cuda, gpu| choose_provider(s, cuda, gpu).map(|(p, _)| p);
+        assert_eq!(got(Auto, true, Some(true)), Some(Provider::Cuda));
+        assert_eq!(got(Auto, true, None), Some(Provider::Cuda));
+        assert_eq!(got(Auto, true, Some(false)), Some(Provider::Cpu));
+        assert_eq!(got(Auto, false, Some(true)), Some(Provider::Cpu));
+        assert_eq!(got(Cpu, true, Some(true)), Some(Provider::Cpu));
+        assert_eq!(got(Cuda, true, Some(false)), Some(Provider::Cuda));
+        assert_eq!(got(Cuda, false, Some(true)), None);
+        let why = choose_provider(Auto, true, Some(false)).unwrap().1.unwrap();
+        assert_eq!(why, "auto: the device is the CPU");
+    }
 
     #[test]
     fn bilinear_upsampling_matches_half_pixel_values() {
