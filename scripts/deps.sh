@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # Installs what building octorm needs beyond Rust: cmake and a C++ compiler for ALE's core,
-# zlib for ALE's ROM loading. Idempotent; installs nothing that is already there.
+# zlib for ALE's ROM loading; for the `bridge` feature (`octorm hk-bridge`) on Linux, the
+# headers xcap builds against (libxcb with randr, PipeWire, libgbm, Wayland; libclang for
+# bindgen), pkg-config, and Xvfb for its end-to-end tests. Idempotent; installs nothing that
+# is already there.
 set -euo pipefail
 
 missing=()
@@ -8,6 +11,14 @@ command -v cmake >/dev/null 2>&1 || missing+=(cmake)
 command -v g++ >/dev/null 2>&1 || command -v c++ >/dev/null 2>&1 || missing+=(g++)
 command -v make >/dev/null 2>&1 || missing+=(make)
 [ -e /usr/include/zlib.h ] || missing+=(zlib1g-dev)
+# The bridge feature (xcap, enigo) and its tests.
+command -v pkg-config >/dev/null 2>&1 || missing+=(pkg-config)
+command -v Xvfb >/dev/null 2>&1 || missing+=(xvfb)
+for pc in xcb:libxcb1-dev xcb-randr:libxcb-randr0-dev libpipewire-0.3:libpipewire-0.3-dev \
+  gbm:libgbm-dev wayland-client:libwayland-dev; do
+  if ! pkg-config --exists "${pc%%:*}" 2>/dev/null; then missing+=("${pc#*:}"); fi
+done
+ls /usr/lib/llvm-*/lib/libclang.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1 || missing+=(libclang-dev)
 
 if ((${#missing[@]})); then
   echo "scripts/deps.sh: installing ${missing[*]}" >&2

@@ -44,6 +44,9 @@ pub enum Command {
     /// Run the configured object extractor over an episode: overlay GIF and per-object
     /// coverage, to check tracking before training.
     Extract(ExtractArgs),
+    /// The game side of Hollow Knight (run it on the game machine): serves the trainer over
+    /// TCP, captures the game window, presses and releases keys, tails the event mod's log.
+    HkBridge(HkBridgeArgs),
 }
 
 /// The config file and its overrides, shared by every command that reads a config.
@@ -167,9 +170,12 @@ pub struct EvalArgs {
     /// Seed of the first episode (default: the config's eval.seed).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Take the most probable action instead of sampling.
-    #[arg(long)]
+    /// Take the most probable action (`eval.greedy`, on by default, as the reference evaluates).
+    #[arg(long, conflicts_with = "sampled")]
     pub greedy: bool,
+    /// Sample actions from the policy instead of taking the most probable one.
+    #[arg(long)]
+    pub sampled: bool,
     /// Write the first episode as an animated GIF, with object boxes.
     #[arg(long, value_name = "FILE")]
     pub video: Option<PathBuf>,
@@ -222,6 +228,80 @@ pub struct WorldModelBenchArgs {
     pub device: DeviceChoice,
 }
 
+/// `octorm hk-bridge`; every flag is checked before the bridge listens.
+#[derive(Debug, Args)]
+pub struct HkBridgeArgs {
+    /// Address to listen on. Anything but a loopback address needs --token or --token-file;
+    /// open only this port to the training machine (the connection is not encrypted).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:7799")]
+    pub listen: String,
+    /// The shared token the trainer must send (its `env.token`).
+    #[arg(long, value_name = "TOKEN", conflicts_with = "token_file")]
+    pub token: Option<String>,
+    /// A file holding the shared token (its contents, trimmed; the trainer's `env.token_file`).
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// The game window: the first window whose title is this, or else contains it
+    /// (case-insensitive).
+    #[arg(long, value_name = "TITLE", default_value = "Hollow Knight")]
+    pub window: String,
+    /// The event mod's log (default on Windows: %USERPROFILE%\AppData\LocalLow\Team
+    /// Cherry\Hollow Knight\custom_log.log; required elsewhere).
+    #[arg(long, value_name = "FILE")]
+    pub log: Option<PathBuf>,
+    /// Agent steps per second the bridge paces itself to (the paper: 9).
+    #[arg(long, default_value_t = 9.0)]
+    pub fps: f64,
+    /// Pixels cut from the captured window's sides (title bar, borders): LEFT,TOP,RIGHT,BOTTOM.
+    #[arg(long, value_name = "L,T,R,B", default_value = "0,0,0,0")]
+    pub crop: String,
+    /// Frame size sent, WIDTHxHEIGHT (default: the cropped window's size at start; the
+    /// reference's client area is 1275x711). Captures of another size are resized.
+    #[arg(long, value_name = "WxH")]
+    pub size: Option<String>,
+    /// How frames are sent: rgb8 (raw, fastest on a LAN) or png (smaller, slower to encode).
+    #[arg(long, default_value = "rgb8", value_parser = ["rgb8", "png"])]
+    pub encoding: String,
+    /// The key held for each bit of a step's mask, bit 0 first: letters, digits, up, down,
+    /// left, right, space, enter, escape, tab, shift, ctrl, alt. The trainer needs 8 (W A S D
+    /// J K L I: up, left, down, right, attack, jump, dash, spell, as bound in the game).
+    #[arg(long, value_name = "KEYS", default_value = "w,a,s,d,j,k,l,i")]
+    pub keys: String,
+    /// The boss being fought, announced to the trainer (Mawlek, HornetProtector, MantisLords,
+    /// MageLord, GodTamer, HKPrime).
+    #[arg(long, default_value = "Mawlek")]
+    pub boss: String,
+    /// Seconds without a Step during a fight after which every key is released and the
+    /// episode is truncated.
+    #[arg(long, value_name = "SECS", default_value_t = 3.0)]
+    pub watchdog: f64,
+    /// The player's health when a fight starts (masks).
+    #[arg(long, default_value_t = 9)]
+    pub max_hp: i64,
+    /// The hub scene: the log's change back to it ends a fight.
+    #[arg(long, value_name = "SCENE", default_value = "GG_Workshop")]
+    pub hub: String,
+    /// How a reset gets from the hub into a fight, after the first: steps `hub:SECS` (wait for
+    /// the hub), `wait:SECS`, `tap:KEY`, `fight:SECS` (wait for the fight's scene), or `none`.
+    #[arg(
+        long,
+        value_name = "STEPS",
+        default_value = crate::hk_bridge::script::DEFAULT_RESET
+    )]
+    pub reset_script: String,
+    /// The first reset's script (the knight already stands at the statue).
+    #[arg(
+        long,
+        value_name = "STEPS",
+        default_value = crate::hk_bridge::script::DEFAULT_FIRST_RESET
+    )]
+    pub first_reset_script: String,
+    /// Capture one frame into this PNG, print its size and exit (to check the window and
+    /// --crop before training).
+    #[arg(long, value_name = "FILE")]
+    pub snapshot: Option<PathBuf>,
+}
+
 #[derive(Debug, Args)]
 pub struct DevicesArgs {
     /// Device to check: auto, flex, cuda, cuda:N or wgpu.
@@ -268,5 +348,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Bench(BenchCommand::Extractor(args)) => commands::bench::extractor(args),
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Extract(args) => commands::extract::run(args),
+        Command::HkBridge(args) => commands::hk_bridge::run(args),
     }
 }

@@ -9,6 +9,7 @@ pub mod commands;
 pub mod config;
 pub mod device;
 pub mod env;
+pub mod hk_bridge;
 pub mod logging;
 pub mod model;
 pub mod objects;

@@ -6,4 +6,5 @@ pub mod devices;
 pub mod env;
 pub mod eval;
 pub mod extract;
+pub mod hk_bridge;
 pub mod train;

@@ -40,3 +40,8 @@ pub fn line_value<'a>(text: &'a str, prefix: &str) -> Option<&'a str> {
     text.lines()
         .find_map(|l| l.find(prefix).map(|i| l[i + prefix.len()..].trim()))
 }
+
+/// The Xvfb test window and bridge process the Hollow Knight bridge's tests and benchmark
+/// share (X11 only).
+#[cfg(unix)]
+pub mod hk_game;
