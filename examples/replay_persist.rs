@@ -20,6 +20,7 @@ fn cfg() -> ReplayConfig {
         precision: Precision::F16,
         recency_fraction: 0.5,
         recency_base: 1.25,
+        recency_mixture: Default::default(),
     }
 }
 

@@ -147,6 +147,7 @@ fn replay_cfg() -> ReplayConfig {
         precision: Precision::F16,
         recency_fraction: 0.5,
         recency_base: 1.25,
+        recency_mixture: Default::default(),
     }
 }
 

@@ -173,6 +173,25 @@ fn train_resume_eval() {
     )
     .unwrap();
     assert_eq!(report["episodes"], 2);
+    // Greedy by default, as the reference evaluates; --sampled samples.
+    assert_eq!(report["greedy"], true);
+    assert!(run.stdout.contains("(greedy)"), "{}", run.stdout);
+    let sampled = octorm(&[
+        "eval",
+        "--checkpoint",
+        rd,
+        "--episodes",
+        "1",
+        "--device",
+        "flex",
+        "--sampled",
+    ]);
+    ok(&sampled);
+    assert!(
+        sampled.stdout.contains("(sampled actions)"),
+        "{}",
+        sampled.stdout
+    );
     assert_eq!(report["returns"].as_array().unwrap().len(), 2);
     assert!(
         report["human_normalised_score"].is_null(),
@@ -622,8 +641,8 @@ fn a_flipped_byte_anywhere_in_a_checkpoint_names_the_file() {
     let tail = std::fs::metadata(ckpt.join("replay-tail.bin"))
         .unwrap()
         .len();
-    // 150 steps of 64x64 frames and two 72-d f16 features, plus a small header.
-    let per_step = 3 * 64 * 64 + 2 * 72 * 2 + 2 + 18;
+    // 150 steps of 64x64 frames and two 72-d f32 features, plus a small header.
+    let per_step = 3 * 64 * 64 + 2 * 72 * 4 + 2 + 18;
     assert!(
         tail >= 150 * per_step && tail < 150 * per_step + 4096,
         "{tail}"
@@ -731,6 +750,7 @@ fn sigkill_at_random_moments_loses_nothing_checkpointed() {
                 precision: ix.precision,
                 recency_fraction: 0.5,
                 recency_base: 1.25,
+                recency_mixture: Default::default(),
             };
             let (buf, _) = chunks::load(&p, &checkpoint::chunks_dir(&p), cfg)
                 .unwrap_or_else(|e| panic!("{}: {e}", p.display()));

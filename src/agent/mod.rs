@@ -17,7 +17,43 @@ use crate::model::layers::Mlp;
 use crate::model::losses::TwoHot;
 use crate::model::optim::ClippedAdam;
 use policy::PolicyKind;
-use returns::{ReturnNormalizer, lambda_return};
+use returns::{LambdaBootstrap, NormStart, ReturnNormalizer, lambda_return};
+
+/// What the critic is regressed onto besides its own λ-return (`agent.slow_critic_target`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SlowCriticTarget {
+    /// The λ-return computed from the slow critic's values: the OC-STORM reference.
+    #[default]
+    LambdaReturn,
+    /// The slow critic's value of the same state: the paper's text and DreamerV3.
+    Value,
+}
+
+/// How the critic's output layer starts (`agent.critic_init`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticInit {
+    /// The layer's usual random initialisation: the reference (PyTorch's default `Linear`).
+    #[default]
+    Random,
+    /// Zero weights, so every value starts at 0: DreamerV3.
+    Zeros,
+}
+
+// What checkpoints from before these options were trained with.
+fn legacy_slow_target() -> SlowCriticTarget {
+    SlowCriticTarget::Value
+}
+fn legacy_bootstrap() -> LambdaBootstrap {
+    LambdaBootstrap::Next
+}
+fn legacy_norm_start() -> NormStart {
+    NormStart::FirstBatch
+}
+fn legacy_critic_init() -> CriticInit {
+    CriticInit::Zeros
+}
 
 /// Sizes and hyperparameters of the actor-critic (paper values by default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -41,6 +77,14 @@ pub struct AgentConfig {
     pub return_norm_decay: f32,
     pub return_percentile_low: f32,
     pub return_percentile_high: f32,
+    #[serde(default = "legacy_slow_target")]
+    pub slow_critic_target: SlowCriticTarget,
+    #[serde(default = "legacy_bootstrap")]
+    pub lambda_bootstrap: LambdaBootstrap,
+    #[serde(default = "legacy_norm_start")]
+    pub return_norm_start: NormStart,
+    #[serde(default = "legacy_critic_init")]
+    pub critic_init: CriticInit,
 }
 
 impl AgentConfig {
@@ -64,6 +108,10 @@ impl AgentConfig {
             return_norm_decay: 0.99,
             return_percentile_low: 0.05,
             return_percentile_high: 0.95,
+            slow_critic_target: SlowCriticTarget::default(),
+            lambda_bootstrap: LambdaBootstrap::default(),
+            return_norm_start: NormStart::default(),
+            critic_init: CriticInit::default(),
         }
     }
 
@@ -79,12 +127,16 @@ impl AgentConfig {
             body: Mlp::new(&widths, device),
             out: LinearConfig::new(self.hidden, self.policy.num_logits()).init(device),
         };
-        // DreamerV3 starts the critic at zero value: its output layer starts at zero.
-        let critic_head = || Head {
-            body: Mlp::new(&widths, device),
-            out: LinearConfig::new(self.hidden, self.critic_bins)
-                .with_initializer(Initializer::Zeros)
-                .init(device),
+        let critic_head = || {
+            let out = LinearConfig::new(self.hidden, self.critic_bins);
+            let out = match self.critic_init {
+                CriticInit::Random => out,
+                CriticInit::Zeros => out.with_initializer(Initializer::Zeros),
+            };
+            Head {
+                body: Mlp::new(&widths, device),
+                out: out.init(device),
+            }
         };
         let critic = critic_head();
         // A separate module (its own parameter ids, so the optimiser never touches it) holding
@@ -172,6 +224,7 @@ impl Agent {
                 config.return_norm_decay,
                 config.return_percentile_low,
                 config.return_percentile_high,
+                config.return_norm_start,
             ),
             config,
         }
@@ -202,8 +255,9 @@ impl Agent {
 
     /// One update of actor and critic on imagined trajectories (SPEC.md section 4):
     /// λ-returns from the critic, REINFORCE with percentile-normalised advantages and an entropy
-    /// bonus, two-hot critic regression to the returns and to the slow critic, global-norm
-    /// clipping, Adam, then the slow critic's EMA step.
+    /// bonus, two-hot critic regression to the returns and to the slow critic (its λ-return or
+    /// its value, [`SlowCriticTarget`]), global-norm clipping, Adam, then the slow critic's EMA
+    /// step.
     pub fn update(&mut self, traj: &Trajectories) -> AgentStats {
         let cfg = &self.config;
         let [b, l1, f] = traj.features.dims();
@@ -218,6 +272,13 @@ impl Agent {
             values.clone().detach(),
             cfg.gamma,
             cfg.lambda,
+            cfg.lambda_bootstrap,
+        );
+        let slow_target = slow_critic_target(
+            cfg,
+            traj.rewards.clone(),
+            traj.continues.clone(),
+            slow_values.detach(),
         );
         let scale = self.normalizer.update(&returns);
         let baseline = values.clone().slice([0..b, 0..l]).detach();
@@ -239,10 +300,7 @@ impl Agent {
             critic_logits.clone(),
             returns.clone().detach().reshape([b * l]),
         );
-        let slow_loss = two_hot.loss(
-            critic_logits,
-            slow_values.slice([0..b, 0..l]).detach().reshape([b * l]),
-        );
+        let slow_loss = two_hot.loss(critic_logits, slow_target.reshape([b * l]));
         let loss = policy_loss.clone() + value_loss.clone() + slow_loss.clone()
             - entropy.clone().mul_scalar(cfg.entropy_coef).reshape([1]);
 
@@ -287,6 +345,32 @@ impl Agent {
         values.push(("actor_critic/return_scale", scale));
         values.push(("actor_critic/grad_norm", grad_norm));
         AgentStats { values }
+    }
+}
+
+/// The critic's second regression target ([`SlowCriticTarget`]).
+///
+/// # Shapes
+/// - `rewards`, `continues`: `[b, l]`
+/// - `slow_values`: `[b, l + 1]`
+/// - output: `[b, l]`
+pub fn slow_critic_target(
+    cfg: &AgentConfig,
+    rewards: Tensor<2>,
+    continues: Tensor<2>,
+    slow_values: Tensor<2>,
+) -> Tensor<2> {
+    let [b, l] = rewards.dims();
+    match cfg.slow_critic_target {
+        SlowCriticTarget::LambdaReturn => lambda_return(
+            rewards,
+            continues,
+            slow_values,
+            cfg.gamma,
+            cfg.lambda,
+            cfg.lambda_bootstrap,
+        ),
+        SlowCriticTarget::Value => slow_values.slice([0..b, 0..l]),
     }
 }
 
@@ -337,6 +421,55 @@ mod tests {
             critic_bins: 15,
             ..AgentConfig::paper(6, policy)
         }
+    }
+
+    #[test]
+    fn slow_critic_targets_by_hand() {
+        let device = Device::flex();
+        let t = |v: Vec<f32>, n: usize| Tensor::<2>::from_data(TensorData::new(v, [1, n]), &device);
+        let mut cfg = AgentConfig {
+            gamma: 0.5,
+            lambda: 0.5,
+            ..tiny(PolicyKind::Categorical(3))
+        };
+        let target = |cfg: &AgentConfig| {
+            slow_critic_target(
+                cfg,
+                t(vec![1.0, 2.0], 2),
+                t(vec![1.0, 0.0], 2),
+                t(vec![4.0, 8.0, 16.0], 3),
+            )
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+        };
+        // The reference: the λ-return of the slow values, R_1 = 2, R_0 = 1 + 0.5 (0.5 * 4 + 0.5 * 2).
+        assert_eq!(cfg.slow_critic_target, SlowCriticTarget::LambdaReturn);
+        assert_eq!(cfg.lambda_bootstrap, LambdaBootstrap::Current);
+        assert_eq!(target(&cfg), [2.5, 2.0]);
+        cfg.lambda_bootstrap = LambdaBootstrap::Next;
+        assert_eq!(target(&cfg), [3.5, 2.0]);
+        // The paper's text: the slow critic's own values of the first l states.
+        cfg.slow_critic_target = SlowCriticTarget::Value;
+        assert_eq!(target(&cfg), [4.0, 8.0]);
+    }
+
+    #[test]
+    fn old_agent_configs_keep_what_they_were_trained_with() {
+        let mut json = serde_json::to_value(tiny(PolicyKind::Categorical(3))).unwrap();
+        for key in [
+            "slow_critic_target",
+            "lambda_bootstrap",
+            "return_norm_start",
+            "critic_init",
+        ] {
+            json.as_object_mut().unwrap().remove(key);
+        }
+        let old: AgentConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(old.slow_critic_target, SlowCriticTarget::Value);
+        assert_eq!(old.lambda_bootstrap, LambdaBootstrap::Next);
+        assert_eq!(old.return_norm_start, NormStart::FirstBatch);
+        assert_eq!(old.critic_init, CriticInit::Zeros);
     }
 
     #[test]

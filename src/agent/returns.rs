@@ -1,13 +1,37 @@
 //! λ-returns and the percentile return normaliser of DreamerV3.
 
 use burn::tensor::Tensor;
+use serde::{Deserialize, Serialize};
+
+/// Which value a λ-return step blends with the next return (`agent.lambda_bootstrap`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LambdaBootstrap {
+    /// `v_t`, the value of the step's own state: what the OC-STORM (and STORM) reference
+    /// computes, the code behind the paper's scores.
+    #[default]
+    Current,
+    /// `v_{t+1}`, the value of the next state: DreamerV3's equation, which the paper cites.
+    Next,
+}
+
+/// Where the return normaliser's percentile EMAs start (`agent.return_norm_start`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormStart {
+    /// At 0, as the reference's `EMAScalar`: the scale stays at its floor of 1 until the EMAs
+    /// have grown apart.
+    #[default]
+    Zero,
+    /// At the first batch's percentiles.
+    FirstBatch,
+}
 
 /// λ-returns over an imagined trajectory:
-/// `R_t = r_t + γ c_t ((1 - λ) v_{t+1} + λ R_{t+1})`, `R_H = v_H` (bootstrap from the critic at
-/// the horizon). `c_t` is 1 where step `t` continues and 0 where it terminates.
-///
-/// (The STORM reference bootstraps with `v_t` instead of `v_{t+1}`; this is DreamerV3's form,
-/// where each step's return only uses values of later states.)
+/// `R_t = r_t + γ c_t ((1 - λ) v + λ R_{t+1})`, `R_H = v_H` (bootstrap from the critic at the
+/// horizon), with `v = v_t` ([`LambdaBootstrap::Current`], the reference) or `v_{t+1}`
+/// ([`LambdaBootstrap::Next`], DreamerV3). `c_t` is 1 where step `t` continues and 0 where it
+/// terminates.
 ///
 /// # Shapes
 /// - `rewards`, `continues`: `[batch, horizon]`
@@ -19,6 +43,7 @@ pub fn lambda_return(
     values: Tensor<2>,
     gamma: f32,
     lambda: f32,
+    bootstrap: LambdaBootstrap,
 ) -> Tensor<2> {
     let [b, h] = rewards.dims();
     assert_eq!(continues.dims(), [b, h], "continues must match rewards");
@@ -32,7 +57,11 @@ pub fn lambda_return(
     let mut out = Vec::with_capacity(h);
     for t in (0..h).rev() {
         let discount = col(&continues, t).mul_scalar(gamma);
-        let blend = col(&values, t + 1).mul_scalar(1.0 - lambda) + next.mul_scalar(lambda);
+        let v = match bootstrap {
+            LambdaBootstrap::Current => t,
+            LambdaBootstrap::Next => t + 1,
+        };
+        let blend = col(&values, v).mul_scalar(1.0 - lambda) + next.mul_scalar(lambda);
         next = col(&rewards, t) + discount * blend;
         out.push(next.clone());
     }
@@ -47,19 +76,21 @@ pub struct ReturnNormalizer {
     decay: f32,
     low_q: f32,
     high_q: f32,
-    /// EMAs of the low and high percentiles; `None` until the first update.
+    /// EMAs of the low and high percentiles; `None` until the first update sets them to its
+    /// percentiles ([`NormStart::FirstBatch`]), 0 from the start with [`NormStart::Zero`].
     pub low: Option<f32>,
     pub high: Option<f32>,
 }
 
 impl ReturnNormalizer {
-    pub fn new(decay: f32, low_q: f32, high_q: f32) -> Self {
+    pub fn new(decay: f32, low_q: f32, high_q: f32, start: NormStart) -> Self {
+        let zero = (start == NormStart::Zero).then_some(0.0);
         Self {
             decay,
             low_q,
             high_q,
-            low: None,
-            high: None,
+            low: zero,
+            high: zero,
         }
     }
 
@@ -119,9 +150,20 @@ mod tests {
             t2(vec![4.0, 8.0, 16.0], [1, 3]),
             0.5,
             0.5,
+            LambdaBootstrap::Next,
         );
         // R_1 = 2 + 0 = 2; R_0 = 1 + 0.5 * (0.5 * 8 + 0.5 * 2) = 3.5
         assert_eq!(r.into_data().try_to_vec::<f32>().unwrap(), [3.5, 2.0]);
+        // The reference's form blends the step's own value: R_0 = 1 + 0.5 * (0.5 * 4 + 0.5 * 2).
+        let r = lambda_return(
+            t2(vec![1.0, 2.0], [1, 2]),
+            t2(vec![1.0, 0.0], [1, 2]),
+            t2(vec![4.0, 8.0, 16.0], [1, 3]),
+            0.5,
+            0.5,
+            LambdaBootstrap::Current,
+        );
+        assert_eq!(r.into_data().try_to_vec::<f32>().unwrap(), [2.5, 2.0]);
 
         // lambda = 1, no termination: discounted reward sum plus discounted bootstrap.
         let r = lambda_return(
@@ -130,6 +172,7 @@ mod tests {
             t2(vec![0.0, 0.0, 0.0, 10.0], [1, 4]),
             0.9,
             1.0,
+            LambdaBootstrap::Current,
         );
         let got = r.into_data().try_to_vec::<f32>().unwrap();
         let want = [1.0 + 0.9 + 0.81 + 7.29, 1.0 + 0.9 + 8.1, 1.0 + 9.0];
@@ -140,7 +183,7 @@ mod tests {
 
     #[test]
     fn normalizer_ema_and_floor() {
-        let mut n = ReturnNormalizer::new(0.99, 0.05, 0.95);
+        let mut n = ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::FirstBatch);
         let returns: Vec<f32> = (0..=100).map(|i| i as f32).collect();
         let s = n.update(&t2(returns, [1, 101]));
         assert!((s - 90.0).abs() < 1e-4, "{s}");
@@ -149,7 +192,24 @@ mod tests {
         assert!((n.low.unwrap() - 4.95).abs() < 1e-4);
         assert!((n.high.unwrap() - 94.05).abs() < 1e-3);
         assert!((s - 89.1).abs() < 1e-3, "{s}");
-        let mut small = ReturnNormalizer::new(0.99, 0.05, 0.95);
+        let mut small = ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::FirstBatch);
         assert_eq!(small.update(&t2(vec![0.1, 0.2], [1, 2])), 1.0);
+    }
+
+    #[test]
+    fn normalizer_from_zero_grows_slowly() {
+        // The reference's start: EMAs at 0, so the first batch moves them by 1% only.
+        let mut n = ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::Zero);
+        assert_eq!(n.scale(), 1.0);
+        let returns: Vec<f32> = (0..=100).map(|i| i as f32).collect();
+        assert_eq!(n.update(&t2(returns.clone(), [1, 101])), 1.0);
+        assert!((n.low.unwrap() - 0.05).abs() < 1e-6);
+        assert!((n.high.unwrap() - 0.95).abs() < 1e-6);
+        // After enough batches it approaches the spread (95 - 5 = 90).
+        let mut s = 0.0;
+        for _ in 0..1000 {
+            s = n.update(&t2(returns.clone(), [1, 101]));
+        }
+        assert!((s - 90.0).abs() < 0.01, "{s}");
     }
 }

@@ -53,7 +53,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     let mut perception = Perception::new(&cfg, env.as_ref())?;
     let episodes = args.episodes.unwrap_or(cfg.eval.episodes).max(1);
     let seed = args.seed.unwrap_or(cfg.eval.seed);
-    let greedy = args.greedy || cfg.eval.greedy;
+    let greedy = args.greedy || (cfg.eval.greedy && !args.sampled);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut gif = args
         .video
@@ -62,7 +62,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         .transpose()?;
     let names = cfg.objects.names.clone();
     let wcfg = wm.config().clone();
-    let mut actor = Actor::new(cfg.train.env_context);
+    let mut actor = Actor::new(cfg.train.env_context, cfg.train.acting_context);
 
     println!(
         "evaluating {} over {episodes} episodes ({})",
@@ -89,11 +89,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
             let obs = single_observation(&p, &wcfg, &device);
             let (action, latents) = if actor.is_empty() {
                 // Every episode starts with NOOP, as in training.
-                (0, wm.encode(&obs).samples)
+                (0, None)
             } else {
-                actor.act(&wm, &agent, obs, &mut rng, greedy)
+                actor.act(&wm, &agent, &obs, &mut rng, greedy)
             };
-            actor.record(latents, action as i64);
+            actor.record(&wm, obs, latents, action as i64);
             let step = env.step(&env.action_space().action(action))?;
             ret += f64::from(step.reward);
             len += 1;

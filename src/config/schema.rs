@@ -248,6 +248,14 @@ pub enum OnnxProvider {
 /// own type, so the setting means exactly what the model does with it.
 pub use crate::model::ModuleSelection as Modules;
 
+/// The actor-critic's options where the paper's text and the code behind its scores differ;
+/// the agent's own types, documented there.
+pub use crate::agent::returns::{LambdaBootstrap, NormStart};
+pub use crate::agent::{CriticInit, SlowCriticTarget};
+/// How replay stores object features (`f32`, the reference; `f16`, half the memory).
+pub use crate::replay::Precision as ReplayPrecision;
+pub use crate::replay::RecencyMixture;
+
 /// `[world_model]`: categorical VAEs, the spatial-temporal transformer, heads, losses, optimiser.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -347,6 +355,16 @@ pub struct AgentSection {
     pub return_norm_decay: f64,
     pub return_percentile_low: f64,
     pub return_percentile_high: f64,
+    /// The critic's second target: `"lambda_return"` (the λ-return from the slow critic's
+    /// values, the reference) or `"value"` (the slow critic's value, the paper's text).
+    pub slow_critic_target: SlowCriticTarget,
+    /// The value a λ-return step blends: `"current"` (v_t, the reference) or `"next"`
+    /// (v_{t+1}, DreamerV3's equation).
+    pub lambda_bootstrap: LambdaBootstrap,
+    /// Where the percentile EMAs start: `"zero"` (the reference) or `"first_batch"`.
+    pub return_norm_start: NormStart,
+    /// The critic's output layer: `"random"` (the reference) or `"zeros"` (DreamerV3).
+    pub critic_init: CriticInit,
 }
 
 impl Default for AgentSection {
@@ -365,6 +383,10 @@ impl Default for AgentSection {
             return_norm_decay: 0.99,
             return_percentile_low: 0.05,
             return_percentile_high: 0.95,
+            slow_critic_target: SlowCriticTarget::default(),
+            lambda_bootstrap: LambdaBootstrap::default(),
+            return_norm_start: NormStart::default(),
+            critic_init: CriticInit::default(),
         }
     }
 }
@@ -385,15 +407,27 @@ pub struct TrainSection {
     pub imagine_batch_size: usize,
     pub imagine_context: usize,
     pub imagine_horizon: usize,
-    /// Real steps of history the world model sees when acting.
+    /// Real steps of history the world model sees when acting: 8 in the reference's code
+    /// (`eval_context_length`, used in training and evaluation), 16 in the paper's table.
     pub env_context: usize,
+    /// How that history is encoded: `"reencode"` (every step, the whole context with the
+    /// current encoders, as the reference) or `"cached"` (each step's posterior kept from when
+    /// it was seen; one frame encoded a step, faster).
+    pub acting_context: ActingContext,
     /// Probability of a uniformly random action while acting.
     pub epsilon: f64,
     /// Cap on training episodes, in agent steps (OC-STORM used 5,000).
     pub max_episode_steps: u64,
     pub replay_capacity: u64,
-    /// Fraction of each replay batch sampled recency-weighted (the rest uniform).
+    /// How replay stores object features: `"f32"` (the reference) or `"f16"` (half the memory:
+    /// 1.23 GB less at 100k steps of K = 3 Cutie features).
+    pub replay_precision: ReplayPrecision,
+    /// Share of replay samples drawn recency-weighted (the rest uniform).
     pub recency_fraction: f64,
+    /// `"per_sample"`: each sample is recency-weighted with probability `recency_fraction`,
+    /// a draw from the mixture (the reference); `"fixed_split"`: exactly that share of each
+    /// batch.
+    pub recency_mixture: RecencyMixture,
     /// Recency weight base: an episode `n` episodes old weighs `recency_base^-n`.
     pub recency_base: f64,
     /// Environment steps between checkpoints.
@@ -412,15 +446,29 @@ impl Default for TrainSection {
             imagine_batch_size: 512,
             imagine_context: 4,
             imagine_horizon: 16,
-            env_context: 16,
+            env_context: 8,
+            acting_context: ActingContext::default(),
             epsilon: 0.01,
             max_episode_steps: 5000,
             replay_capacity: 100_000,
+            replay_precision: ReplayPrecision::F32,
             recency_fraction: 0.5,
+            recency_mixture: RecencyMixture::default(),
             recency_base: 1.25,
             checkpoint_every: 10_000,
         }
     }
+}
+
+/// How the acting history is encoded (`train.acting_context`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActingContext {
+    /// The whole context re-encoded every step with the current encoders (the reference).
+    #[default]
+    Reencode,
+    /// Each step's posterior sample kept from when it was seen.
+    Cached,
 }
 
 /// `[eval]`: scoring a trained agent.
@@ -429,7 +477,7 @@ impl Default for TrainSection {
 pub struct EvalSection {
     pub episodes: u32,
     pub seed: u64,
-    /// Take the most probable action instead of sampling.
+    /// Take the most probable action instead of sampling (the reference's evaluation does).
     pub greedy: bool,
 }
 
@@ -438,7 +486,7 @@ impl Default for EvalSection {
         Self {
             episodes: 20,
             seed: 1_000_000,
-            greedy: false,
+            greedy: true,
         }
     }
 }

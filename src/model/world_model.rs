@@ -26,6 +26,16 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// Observations `[b, t_i, ...]` joined along time.
+    pub fn cat_time(parts: Vec<Observation>) -> Self {
+        let objects: Option<Vec<Tensor<4>>> = parts.iter().map(|p| p.objects.clone()).collect();
+        let frames: Option<Vec<Tensor<5>>> = parts.iter().map(|p| p.frames.clone()).collect();
+        Self {
+            objects: objects.map(|o| Tensor::cat(o, 1)),
+            frames: frames.map(|f| Tensor::cat(f, 1)),
+        }
+    }
+
     /// `[batch, time]` of whichever part is present.
     pub fn batch_time(&self) -> Option<[usize; 2]> {
         match (&self.objects, &self.frames) {

@@ -31,6 +31,18 @@ pub enum Precision {
     F32,
 }
 
+/// How a batch splits between recency-weighted and uniform samples.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RecencyMixture {
+    /// Each sample is recency-weighted with probability `recency_fraction`: one draw from the
+    /// mixture distribution, as the reference samples.
+    #[default]
+    PerSample,
+    /// Exactly `round(batch * recency_fraction)` recency-weighted samples a batch.
+    FixedSplit,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReplayConfig {
     /// Steps kept; the oldest are dropped past it.
@@ -42,6 +54,7 @@ pub struct ReplayConfig {
     pub precision: Precision,
     pub recency_fraction: f64,
     pub recency_base: f64,
+    pub recency_mixture: RecencyMixture,
 }
 
 impl ReplayConfig {
@@ -239,7 +252,17 @@ impl ReplayBuffer {
             });
         }
         let last_start = self.len - len;
-        let recent = ((batch as f64) * self.cfg.recency_fraction).round() as usize;
+        let recent = match self.cfg.recency_mixture {
+            RecencyMixture::FixedSplit => {
+                ((batch as f64) * self.cfg.recency_fraction).round() as usize
+            }
+            // The count of mixture draws that fall on the recency component: the draws are
+            // independent, so drawing their number first and the samples after is the same
+            // distribution.
+            RecencyMixture::PerSample => (0..batch)
+                .filter(|_| rng.random::<f64>() < self.cfg.recency_fraction)
+                .count(),
+        };
         let mut starts = Vec::with_capacity(batch);
         if recent > 0 {
             // Episodes as runs of logical indices, clipped to valid starts, with their weights.
@@ -488,6 +511,7 @@ mod tests {
             precision: Precision::F32,
             recency_fraction: 0.5,
             recency_base: 1.25,
+            recency_mixture: Default::default(),
         }
     }
 
@@ -506,6 +530,66 @@ mod tests {
             first,
         })
         .unwrap();
+    }
+
+    #[test]
+    fn per_sample_mixture_draws_the_recency_share_per_sample() {
+        let mut cfg = ReplayConfig {
+            capacity: 400,
+            image_size: 2,
+            num_objects: 0,
+            obj_dim: 0,
+            precision: Precision::F32,
+            recency_fraction: 0.5,
+            recency_base: 1.25,
+            recency_mixture: RecencyMixture::PerSample,
+        };
+        // Ten episodes of 40 steps; the recency component puts most of its mass on the last.
+        let fill = |cfg: &ReplayConfig| {
+            let mut r = ReplayBuffer::new(cfg.clone());
+            let frame = vec![0u8; 12];
+            for i in 0..400 {
+                r.push(Transition {
+                    frame: &frame,
+                    objects: &[],
+                    presence: &[],
+                    action: 0,
+                    reward: 0.0,
+                    terminated: i % 40 == 39,
+                    life_lost: false,
+                    first: i % 40 == 0,
+                })
+                .unwrap();
+            }
+            r
+        };
+        // Batches of one sample: a fixed split rounds its half up to the recency component
+        // every time, a per-sample draw takes it half the time.
+        let share_last = |r: &ReplayBuffer, rng: &mut ChaCha8Rng| {
+            let n = 4000;
+            let hits = (0..n)
+                .filter(|_| r.sample_starts(1, 1, rng).unwrap()[0] >= 360)
+                .count();
+            hits as f64 / n as f64
+        };
+        // The last episode's share of the recency component, and of the uniform one.
+        let recency = 1.0 / (0..10).map(|k| 1.25f64.powi(-k)).sum::<f64>();
+        let uniform = 0.1;
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mixed = share_last(&fill(&cfg), &mut rng);
+        let want = 0.5 * recency + 0.5 * uniform;
+        // Four standard errors of a 4000-draw share.
+        let tol = 4.0 * (want * (1.0 - want) / 4000.0).sqrt();
+        assert!(
+            (mixed - want).abs() < tol,
+            "per sample: {mixed}, mixture {want}"
+        );
+        cfg.recency_mixture = RecencyMixture::FixedSplit;
+        let split = share_last(&fill(&cfg), &mut rng);
+        assert!(
+            (split - recency).abs() < tol,
+            "fixed split: {split}, recency {recency}"
+        );
     }
 
     #[test]
@@ -643,6 +727,7 @@ mod tests {
             precision: Precision::F16,
             recency_fraction: 0.5,
             recency_base: 1.25,
+            recency_mixture: Default::default(),
         };
         let bytes = c.bytes_per_step() * c.capacity;
         assert!(bytes < 6 << 30, "{bytes}");

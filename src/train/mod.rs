@@ -9,7 +9,7 @@ pub mod settings;
 
 use crate::agent::policy::PolicyKind;
 use crate::agent::{Agent, AgentConfig, Trajectories};
-use crate::config::Config;
+use crate::config::{ActingContext, Config};
 use crate::env::{self, ActionSpace, AreaResize, Env, Frame};
 use crate::model::{
     Latents, Observation, RewardProbe, WorldModel, WorldModelBatch, WorldModelConfig,
@@ -188,21 +188,34 @@ pub struct TrainSummary {
     pub interrupted: bool,
 }
 
-/// The agent acting in the real environment: a short history of posterior latents and actions
-/// gives the hidden state, the current observation's posterior the latent (the same feature
-/// layout imagination uses). The reference re-encodes its whole context every step; this keeps
-/// each step's latents, so a step encodes one frame.
+/// The agent acting in the real environment: a short history of observations (or their
+/// posterior samples) and actions gives the hidden state, the current observation's posterior
+/// the latent (the same feature layout imagination uses). As the reference does, the default
+/// ([`ActingContext::Reencode`]) encodes the whole context again every step, so the history is
+/// seen through the current encoders; [`ActingContext::Cached`] keeps each step's sample from
+/// when it was seen, and encodes one frame a step.
 pub struct Actor {
-    history: VecDeque<(Latents, i64)>,
+    history: VecDeque<(Remembered, i64)>,
     context: usize,
+    mode: ActingContext,
+}
+
+/// One step of an [`Actor`]'s history.
+#[derive(Debug, Clone)]
+pub enum Remembered {
+    /// A `[1, 1, ...]` observation, encoded again each step.
+    Observation(Observation),
+    /// Its `[1, 1, ...]` posterior sample, kept.
+    Latents(Latents),
 }
 
 impl Actor {
     /// An actor that remembers the last `context` steps.
-    pub fn new(context: usize) -> Self {
+    pub fn new(context: usize, mode: ActingContext) -> Self {
         Self {
             history: VecDeque::new(),
             context,
+            mode,
         }
     }
 
@@ -217,7 +230,8 @@ impl Actor {
     }
 
     /// Samples an action (the mode with `greedy`) for observation `obs` given the history;
-    /// returns it with the observation's latents, which [`record`](Self::record) takes.
+    /// returns it with the observation's sample where that was computed on the way, which
+    /// [`record`](Self::record) takes.
     ///
     /// # Panics
     /// With an empty history: the first step of an episode has no hidden state, and the
@@ -226,28 +240,51 @@ impl Actor {
         &mut self,
         wm: &WorldModel,
         agent: &Agent,
-        obs: Observation,
+        obs: &Observation,
         rng: &mut ChaCha8Rng,
         greedy: bool,
-    ) -> (u64, Latents) {
-        let post = wm.encode(&obs);
-        let latents = post.samples;
+    ) -> (u64, Option<Latents>) {
         let device = obs
             .frames
             .as_ref()
             .map(|f| f.device())
             .or_else(|| obs.objects.as_ref().map(|o| o.device()))
             .expect("an observation part");
-        let hist: Vec<Latents> = self.history.iter().map(|(l, _)| l.clone()).collect();
         let acts: Vec<i64> = self.history.iter().map(|(_, a)| *a).collect();
         let n = acts.len();
+        let (context, current) = match self.mode {
+            ActingContext::Reencode => {
+                let mut steps: Vec<Observation> = self
+                    .history
+                    .iter()
+                    .map(|(r, _)| match r {
+                        Remembered::Observation(o) => o.clone(),
+                        Remembered::Latents(_) => panic!("a re-encoding actor keeps observations"),
+                    })
+                    .collect();
+                steps.push(obs.clone());
+                let all = wm.encode(&Observation::cat_time(steps)).samples;
+                (all.slice_time(0..n), all.slice_time(n..n + 1))
+            }
+            ActingContext::Cached => {
+                let hist: Vec<Latents> = self
+                    .history
+                    .iter()
+                    .map(|(r, _)| match r {
+                        Remembered::Latents(l) => l.clone(),
+                        Remembered::Observation(_) => panic!("a caching actor keeps latents"),
+                    })
+                    .collect();
+                (Latents::cat_time(hist), wm.encode(obs).samples)
+            }
+        };
         let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
         let mut cache = wm.empty_cache();
-        let hidden = wm.observe(&Latents::cat_time(hist), actions, &mut cache);
+        let hidden = wm.observe(&context, actions, &mut cache);
         let [_, t, slots, d] = hidden.dims();
         let last = hidden.slice([0..1, t - 1..t, 0..slots, 0..d]);
         let features = wm
-            .features(&latents, last)
+            .features(&current, last)
             .reshape([1, wm.config().feature_dim()]);
         let logits = agent
             .nets
@@ -259,12 +296,26 @@ impl Actor {
             .try_to_vec::<f32>()
             .expect("f32 logits");
         let action = agent.config.policy.sample_host(&logits, greedy, rng);
-        (action, latents)
+        let kept = (self.mode == ActingContext::Cached).then_some(current);
+        (action, kept)
     }
 
-    /// Appends a step to the history.
-    pub fn record(&mut self, latents: Latents, action: i64) {
-        self.history.push_back((latents, action));
+    /// Appends a step to the history: the observation, or its posterior sample (`latents`
+    /// when [`act`](Self::act) returned it, else encoded here).
+    pub fn record(
+        &mut self,
+        wm: &WorldModel,
+        obs: Observation,
+        latents: Option<Latents>,
+        action: i64,
+    ) {
+        let step = match self.mode {
+            ActingContext::Reencode => Remembered::Observation(obs),
+            ActingContext::Cached => {
+                Remembered::Latents(latents.unwrap_or_else(|| wm.encode(&obs).samples))
+            }
+        };
+        self.history.push_back((step, action));
         while self.history.len() > self.context {
             self.history.pop_front();
         }
@@ -375,7 +426,15 @@ pub fn train(
     if let Some(resume) = &opts.resume {
         let ckpt = checkpoint::resolve(resume)?;
         let m = checkpoint::load_meta(&ckpt)?;
-        if m.config != resolved_toml {
+        // Compared as parsed and written again, so a run recorded before a config key existed
+        // (and so without it) still matches its own config with that key's default.
+        let recorded = crate::config::parse(
+            &ckpt.join("meta.json").display().to_string(),
+            &m.config,
+            &[],
+        )
+        .map(|c| toml::to_string_pretty(&c).expect("a config serialises to TOML"))?;
+        if recorded != resolved_toml {
             bail!(
                 "{} was trained with a different config; resume uses the run's own config.toml (differences are not applied)",
                 ckpt.display()
@@ -453,7 +512,7 @@ pub fn train(
 
     let mut rng = meta.rng.clone();
     let mut last_ckpt: Option<PathBuf> = resumed_from;
-    let mut actor = Actor::new(t.env_context);
+    let mut actor = Actor::new(t.env_context, t.acting_context);
     let mut ep = open_episode(
         saved_session,
         env.as_mut(),
@@ -499,13 +558,13 @@ pub fn train(
         let obs = single_observation(&perceived, &wm_cfg, &opts.device);
         let (action, latents) = if ep.first {
             // Every episode starts with NOOP (action 0 of the minimal set).
-            (0, wm_v.encode(&obs).samples)
+            (0, None)
         } else if !warm || rng.random::<f64>() < t.epsilon {
-            (space.random_code(&mut rng), wm_v.encode(&obs).samples)
+            (space.random_code(&mut rng), None)
         } else {
-            actor.act(&wm_v, &agent, obs, &mut rng, false)
+            actor.act(&wm_v, &agent, &obs, &mut rng, false)
         };
-        actor.record(latents, action as i64);
+        actor.record(&wm_v, obs, latents, action as i64);
         let step = env.step(&space.action(action))?;
         for note in env.take_notes() {
             rd.log(&format!("env at step {}: {note}", meta.env_steps + 1));
@@ -817,7 +876,15 @@ fn open_episode(
     let (mut recent, mut probes) = (VecDeque::new(), Vec::new());
     if let Some(s) = saved {
         match continue_session(&s, env, perception, device) {
-            Ok((ep, history)) => {
+            Ok((ep, history))
+                if history.iter().all(|(r, _)| {
+                    matches!(
+                        (r, actor.mode),
+                        (Remembered::Observation(_), ActingContext::Reencode)
+                            | (Remembered::Latents(_), ActingContext::Cached)
+                    )
+                }) =>
+            {
                 actor.history = history.into();
                 rd.log(&format!(
                     "resume at step {step}: the episode goes on from its step {}",
@@ -825,7 +892,11 @@ fn open_episode(
                 ));
                 return Ok(ep);
             }
-            Err(why) => {
+            other => {
+                let why = match other {
+                    Err(why) => why,
+                    Ok(_) => "the saved acting history is of the other train.acting_context".into(),
+                };
                 rd.log(&format!(
                     "resume at step {step}: a new episode starts: {why}"
                 ));
@@ -851,7 +922,7 @@ fn continue_session(
     env: &mut dyn Env,
     perception: &mut Perception,
     device: &Device,
-) -> Result<(Episode, Vec<(Latents, i64)>), String> {
+) -> Result<(Episode, Vec<(Remembered, i64)>), String> {
     if let Some(why) = &s.unresumable {
         return Err(why.clone());
     }

@@ -12,9 +12,9 @@
 //! an extractor that does not save its memory (Cutie's and SAM2's banks) makes the session
 //! *unresumable*: the reason is recorded and a resumed run starts a new episode, as before.
 
-use super::Actor;
+use super::{Actor, Remembered};
 use crate::env::Frame;
-use crate::model::{Latents, RewardProbe};
+use crate::model::{Latents, Observation, RewardProbe};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -109,11 +109,18 @@ impl SavedTensor {
     }
 }
 
-/// One step of the actor's history.
+/// One step of the actor's history: its posterior sample (`objects`, `visual`, for a caching
+/// actor) or its observation (`observed_objects`, `observed_frames`, for a re-encoding one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SavedStep {
+    #[serde(default)]
     pub objects: Option<SavedTensor>,
+    #[serde(default)]
     pub visual: Option<SavedTensor>,
+    #[serde(default)]
+    pub observed_objects: Option<SavedTensor>,
+    #[serde(default)]
+    pub observed_frames: Option<SavedTensor>,
     pub action: i64,
 }
 
@@ -180,10 +187,21 @@ impl Session {
             history: actor
                 .history
                 .iter()
-                .map(|(l, a)| SavedStep {
-                    objects: l.objects.as_ref().map(SavedTensor::of),
-                    visual: l.visual.as_ref().map(SavedTensor::of),
-                    action: *a,
+                .map(|(r, a)| match r {
+                    Remembered::Latents(l) => SavedStep {
+                        objects: l.objects.as_ref().map(SavedTensor::of),
+                        visual: l.visual.as_ref().map(SavedTensor::of),
+                        observed_objects: None,
+                        observed_frames: None,
+                        action: *a,
+                    },
+                    Remembered::Observation(o) => SavedStep {
+                        objects: None,
+                        visual: None,
+                        observed_objects: o.objects.as_ref().map(SavedTensor::of),
+                        observed_frames: o.frames.as_ref().map(SavedTensor::of),
+                        action: *a,
+                    },
                 })
                 .collect(),
             probes: episode.probes.clone(),
@@ -191,7 +209,7 @@ impl Session {
     }
 
     /// The open episode and the actor's history on `device`, checked for consistency.
-    pub fn episode(&self, device: &Device) -> Result<(Episode, Vec<(Latents, i64)>), String> {
+    pub fn episode(&self, device: &Device) -> Result<(Episode, Vec<(Remembered, i64)>), String> {
         if self.version != SESSION_VERSION {
             return Err(format!(
                 "layout version {} (this octorm reads {SESSION_VERSION})",
@@ -211,13 +229,27 @@ impl Session {
             .history
             .iter()
             .map(|s| {
-                Ok((
-                    Latents {
+                let observed = s.observed_objects.is_some() || s.observed_frames.is_some();
+                let step = if observed {
+                    Remembered::Observation(Observation {
+                        objects: s
+                            .observed_objects
+                            .as_ref()
+                            .map(|t| t.tensor(device))
+                            .transpose()?,
+                        frames: s
+                            .observed_frames
+                            .as_ref()
+                            .map(|t| t.tensor(device))
+                            .transpose()?,
+                    })
+                } else {
+                    Remembered::Latents(Latents {
                         objects: s.objects.as_ref().map(|t| t.tensor(device)).transpose()?,
                         visual: s.visual.as_ref().map(|t| t.tensor(device)).transpose()?,
-                    },
-                    s.action,
-                ))
+                    })
+                };
+                Ok((step, s.action))
             })
             .collect::<Result<Vec<_>, String>>()?;
         Ok((
@@ -270,14 +302,21 @@ mod tests {
         let device = Device::flex();
         let values = vec![0.0f32, 1.0, -0.0, f32::MIN_POSITIVE, 0.1, 3.5];
         let t = Tensor::<3>::from_data(TensorData::new(values.clone(), [1, 1, 6]), &device);
-        let mut actor = Actor::new(4);
-        actor.record(
-            Latents {
+        let mut actor = Actor::new(4, crate::config::ActingContext::Cached);
+        actor.history.push_back((
+            Remembered::Latents(Latents {
                 objects: None,
-                visual: Some(t),
-            },
+                visual: Some(t.clone()),
+            }),
             3,
-        );
+        ));
+        actor.history.push_back((
+            Remembered::Observation(Observation {
+                objects: None,
+                frames: Some(t.reshape([1, 1, 1, 2, 3])),
+            }),
+            1,
+        ));
         let episode = Episode {
             frame: Frame::new(2, 1),
             ret: 1.5,
@@ -293,16 +332,22 @@ mod tests {
         let (ep, hist) = back.episode(&device).unwrap();
         assert_eq!((ep.ret, ep.len, ep.first), (1.5, 7, false));
         assert_eq!(ep.recent, episode.recent);
-        let got = hist[0]
-            .0
-            .visual
-            .clone()
-            .unwrap()
-            .into_data()
-            .try_to_vec::<f32>();
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let Remembered::Latents(l) = &hist[0].0 else {
+            panic!("a sample was saved")
+        };
+        let got = l.visual.clone().unwrap().into_data().try_to_vec::<f32>();
         assert_eq!(bits(&got.unwrap()), bits(&values));
         assert_eq!(hist[0].1, 3);
+        let Remembered::Observation(o) = &hist[1].0 else {
+            panic!("an observation was saved")
+        };
+        let frames = o.frames.clone().unwrap();
+        assert_eq!(frames.dims(), [1, 1, 1, 2, 3]);
+        assert_eq!(
+            bits(&frames.into_data().try_to_vec::<f32>().unwrap()),
+            bits(&values)
+        );
 
         // Damaged dims are refused, and a missing state makes the session unresumable.
         let mut bad = s.clone();

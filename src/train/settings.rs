@@ -5,7 +5,7 @@ use crate::agent::policy::PolicyKind;
 use crate::config::Config;
 use crate::env::ActionSpace;
 use crate::model::{LossWeights, WorldModelConfig};
-use crate::replay::{Precision, ReplayConfig};
+use crate::replay::ReplayConfig;
 
 /// The world model a config describes, for an environment with action space `space` and an
 /// extractor emitting `obj_dim`-sized features.
@@ -78,6 +78,10 @@ pub fn agent_config(c: &Config, feature_dim: usize, space: ActionSpace) -> Agent
         return_norm_decay: a.return_norm_decay as f32,
         return_percentile_low: a.return_percentile_low as f32,
         return_percentile_high: a.return_percentile_high as f32,
+        slow_critic_target: a.slow_critic_target,
+        lambda_bootstrap: a.lambda_bootstrap,
+        return_norm_start: a.return_norm_start,
+        critic_init: a.critic_init,
     }
 }
 
@@ -93,8 +97,9 @@ pub fn replay_config(c: &Config, obj_dim: usize) -> ReplayConfig {
         image_size: c.env.image_size as usize,
         num_objects: k,
         obj_dim: if k == 0 { 0 } else { obj_dim },
-        precision: Precision::F16,
+        precision: c.train.replay_precision,
         recency_fraction: c.train.recency_fraction,
         recency_base: c.train.recency_base,
+        recency_mixture: c.train.recency_mixture,
     }
 }
