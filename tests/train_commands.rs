@@ -192,6 +192,25 @@ fn train_resume_eval() {
         "{}",
         sampled.stdout
     );
+    // The same checkpoint and seed score the same, sampled latents and actions included.
+    let eval_json = run_dir.join("checkpoints/step-000000400/eval.json");
+    let returns = || {
+        let run = octorm(&[
+            "eval",
+            "--checkpoint",
+            rd,
+            "--episodes",
+            "3",
+            "--device",
+            "flex",
+            "--sampled",
+        ]);
+        ok(&run);
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&eval_json).unwrap()).unwrap();
+        v["returns"].clone()
+    };
+    assert_eq!(returns(), returns());
     assert_eq!(report["returns"].as_array().unwrap().len(), 2);
     assert!(
         report["human_normalised_score"].is_null(),

@@ -74,6 +74,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         let mut frame = env.reset(Some(seed.wrapping_add(u64::from(ep))))?.frame;
         perception.reset();
         actor.clear();
+        // The latents are samples from the device's stream: seeded per episode, the same
+        // checkpoint and seed score the same.
+        device.seed(crate::train::session::device_seed(seed, u64::from(ep)));
         let (mut ret, mut len) = (0f64, 0u64);
         loop {
             let p = perception.perceive(&frame)?;
