@@ -10,23 +10,11 @@ use crate::config::CatchSection;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Everything [`CatchEnv`] carries between steps, for [`Env::save_state`].
-#[derive(serde::Serialize, serde::Deserialize)]
-struct SavedCatch {
-    cfg: CatchSection,
-    rng: ChaCha8Rng,
-    ball: (i32, i32),
-    drift: i32,
-    paddle_x: i32,
-    balls_left: u32,
-    t: u32,
-    started: bool,
-}
-
 const BALL_COLOUR: [u8; 3] = [255, 255, 255];
 const PADDLE_COLOUR: [u8; 3] = [255, 220, 0];
 
-/// The catch game.
+/// The catch game. Serialised whole for [`Env::save_state`]: every field is state.
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct CatchEnv {
     cfg: CatchSection,
     rng: ChaCha8Rng,
@@ -237,36 +225,20 @@ impl Env for CatchEnv {
     }
 
     fn save_state(&self) -> Result<Option<Vec<u8>>, EnvError> {
-        let saved = SavedCatch {
-            cfg: self.cfg.clone(),
-            rng: self.rng.clone(),
-            ball: self.ball,
-            drift: self.drift,
-            paddle_x: self.paddle_x,
-            balls_left: self.balls_left,
-            t: self.t,
-            started: self.started,
-        };
         Ok(Some(
-            serde_json::to_vec(&saved).expect("catch state serialises"),
+            serde_json::to_vec(self).expect("catch state serialises"),
         ))
     }
 
     fn restore_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
-        let s: SavedCatch = serde_json::from_slice(state)
+        let saved: CatchEnv = serde_json::from_slice(state)
             .map_err(|e| EnvError::State(format!("not a catch state ({e})")))?;
-        if s.cfg != self.cfg {
+        if saved.cfg != self.cfg {
             return Err(EnvError::State(
                 "the catch state was saved with different env.catch settings".into(),
             ));
         }
-        self.rng = s.rng;
-        self.ball = s.ball;
-        self.drift = s.drift;
-        self.paddle_x = s.paddle_x;
-        self.balls_left = s.balls_left;
-        self.t = s.t;
-        self.started = s.started;
+        *self = saved;
         Ok(())
     }
 

@@ -875,16 +875,8 @@ fn open_episode(
 ) -> anyhow::Result<Episode> {
     let (mut recent, mut probes) = (VecDeque::new(), Vec::new());
     if let Some(s) = saved {
-        match continue_session(&s, env, perception, device) {
-            Ok((ep, history))
-                if history.iter().all(|(r, _)| {
-                    matches!(
-                        (r, actor.mode),
-                        (Remembered::Observation(_), ActingContext::Reencode)
-                            | (Remembered::Latents(_), ActingContext::Cached)
-                    )
-                }) =>
-            {
+        match continue_session(&s, env, perception, actor.mode, device) {
+            Ok((ep, history)) => {
                 actor.history = history.into();
                 rd.log(&format!(
                     "resume at step {step}: the episode goes on from its step {}",
@@ -892,11 +884,7 @@ fn open_episode(
                 ));
                 return Ok(ep);
             }
-            other => {
-                let why = match other {
-                    Err(why) => why,
-                    Ok(_) => "the saved acting history is of the other train.acting_context".into(),
-                };
+            Err(why) => {
                 rd.log(&format!(
                     "resume at step {step}: a new episode starts: {why}"
                 ));
@@ -921,12 +909,23 @@ fn continue_session(
     s: &Session,
     env: &mut dyn Env,
     perception: &mut Perception,
+    mode: ActingContext,
     device: &Device,
 ) -> Result<(Episode, Vec<(Remembered, i64)>), String> {
     if let Some(why) = &s.unresumable {
         return Err(why.clone());
     }
     let (ep, history) = s.episode(device)?;
+    let fits = |r: &Remembered| {
+        matches!(
+            (r, mode),
+            (Remembered::Observation(_), ActingContext::Reencode)
+                | (Remembered::Latents(_), ActingContext::Cached)
+        )
+    };
+    if !history.iter().all(|(r, _)| fits(r)) {
+        return Err("the saved acting history is of the other train.acting_context".into());
+    }
     if (ep.frame.width, ep.frame.height) != env.frame_size() {
         return Err(format!(
             "the saved frame is {}x{}, the environment's {:?}",
