@@ -49,7 +49,14 @@ pub struct Meta {
     pub format: String,
     pub version: u32,
     pub env_steps: u64,
+    /// World-model updates.
     pub train_steps: u64,
+    /// Imagination batches and actor-critic updates (0 in checkpoints from before they were
+    /// counted).
+    #[serde(default)]
+    pub imaginations: u64,
+    #[serde(default)]
+    pub actor_critic_steps: u64,
     pub episodes: u64,
     /// The resolved config the run uses, as TOML.
     pub config: String,
@@ -162,6 +169,7 @@ fn zero_self_sum(bytes: &[u8]) -> Option<(Vec<u8>, String, usize)> {
 /// checkpoint's directory.
 pub fn save(dir: &Path, s: Saving<'_>, keep: usize) -> Result<PathBuf, CheckpointError> {
     let name = format!("step-{:09}", s.meta.env_steps);
+    sweep_leftovers(dir);
     let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     let saved = write_checkpoint(dir, &name, &tmp, s, keep);
@@ -244,7 +252,7 @@ fn write_checkpoint(
     sync_dir(tmp);
 
     let final_dir = dir.join(name);
-    let _ = std::fs::remove_dir_all(&final_dir);
+    discard(dir, &final_dir);
     std::fs::rename(tmp, &final_dir).map_err(write_err(&final_dir))?;
     let latest_tmp = dir.join(format!(".latest-{}", std::process::id()));
     std::fs::write(&latest_tmp, name).map_err(write_err(&latest_tmp))?;
@@ -339,9 +347,47 @@ fn prune(dir: &Path, keep: usize) -> Vec<PathBuf> {
     let n = steps.len();
     let kept = steps.split_off(n.saturating_sub(keep));
     for old in steps {
-        let _ = std::fs::remove_dir_all(old);
+        discard(dir, &old);
     }
     kept
+}
+
+/// Removes a checkpoint directory without ever exposing it half-deleted: it is first renamed
+/// to a hidden name (atomic), so a process killed while deleting leaves a `.trash-*` directory
+/// that no reader lists, never a `step-*` one without its `meta.json`.
+fn discard(dir: &Path, ckpt: &Path) {
+    // Only directories are checkpoints; anything else under the name is not ours to move.
+    if !ckpt.is_dir() {
+        return;
+    }
+    let name = ckpt.file_name().unwrap_or_default().to_string_lossy();
+    let trash = dir.join(format!(".trash-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&trash);
+    match std::fs::rename(ckpt, &trash) {
+        Ok(()) => {
+            let _ = std::fs::remove_dir_all(&trash);
+        }
+        Err(_) => {
+            let _ = std::fs::remove_dir_all(ckpt);
+        }
+    }
+}
+
+/// Deletes what killed writers left behind (half-written `.tmp-*` checkpoints, `.trash-*`
+/// directories caught mid-delete, `.latest-*` pointers): they hold disk space and nothing else.
+/// One run directory has one writer, so nothing here belongs to a live process.
+fn sweep_leftovers(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if n.starts_with(".tmp-") || n.starts_with(".trash-") {
+            let _ = std::fs::remove_dir_all(e.path());
+        } else if n.starts_with(".latest-") {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// Reads and checks `meta.json` of a checkpoint directory.
@@ -527,6 +573,37 @@ mod tests {
         );
         let (ha, hb) = (a.reward_logits(hidden.clone()), b.reward_logits(hidden));
         assert!(max_abs_diff(ha, hb) < 1e-5, "reward predictions differ");
+    }
+
+    /// Pruning and the leftover sweep leave only `step-*` directories that are whole: killed
+    /// writers' temporaries go, a pruned checkpoint never stays half-deleted under its name.
+    #[test]
+    fn pruning_and_sweeping_leave_only_whole_checkpoints() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        for n in 1..=3 {
+            let ck = d.join(format!("step-{n:09}"));
+            std::fs::create_dir_all(ck.join("sub")).unwrap();
+            std::fs::write(ck.join("meta.json"), "{}").unwrap();
+            std::fs::write(ck.join("sub/x"), "x").unwrap();
+        }
+        for leftover in [".tmp-step-000000004-99", ".trash-step-000000000-98"] {
+            std::fs::create_dir_all(d.join(leftover).join("sub")).unwrap();
+            std::fs::write(d.join(leftover).join("sub/y"), "y").unwrap();
+        }
+        std::fs::write(d.join(".latest-97"), "step-000000004").unwrap();
+        std::fs::write(d.join("latest"), "step-000000003").unwrap();
+        sweep_leftovers(d);
+        let kept = prune(d, 2);
+        let mut names: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["latest", "step-000000002", "step-000000003"]);
+        assert_eq!(kept, [d.join("step-000000002"), d.join("step-000000003")]);
+        assert!(d.join("step-000000003/sub/x").is_file());
     }
 
     /// Adam's moments survive the files: a model and optimiser rebuilt from them (new modules,
