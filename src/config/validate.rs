@@ -317,6 +317,7 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
     v.at_least("train.imagine_batch_size", t.imagine_batch_size, 1);
     v.at_least("train.imagine_context", t.imagine_context, 1);
     v.at_least("train.imagine_horizon", t.imagine_horizon, 1);
+    v.at_least("train.imagine_every", t.imagine_every, 1);
     v.at_least("train.env_context", t.env_context, 1);
     let max_len = wm.max_seq_len;
     v.check(t.batch_length <= max_len, "train.batch_length", || {
@@ -335,6 +336,26 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
             )
         },
     );
+    // The world model trains on windows of batch_length steps that start at position 0, so
+    // its learned temporal embedding has never seen later positions: imagination or acting
+    // there runs on untrained rows (random rewards and continuations at the horizon's end).
+    v.check(
+        t.imagine_context + t.imagine_horizon > max_len
+            || t.imagine_context + t.imagine_horizon <= t.batch_length,
+        "train.imagine_horizon",
+        || {
+            format!(
+                "train.imagine_context + train.imagine_horizon must be at most train.batch_length = {} (got {} + {}): the world model is trained on positions below batch_length only",
+                t.batch_length, t.imagine_context, t.imagine_horizon
+            )
+        },
+    );
+    v.check(t.env_context <= t.batch_length, "train.env_context", || {
+        format!(
+            "must be at most train.batch_length = {} (got {}): the world model is trained on positions below batch_length only",
+            t.batch_length, t.env_context
+        )
+    });
     v.check(t.env_context <= max_len, "train.env_context", || {
         format!(
             "must be at most world_model.max_seq_len = {max_len} (got {})",
@@ -440,6 +461,20 @@ mod tests {
             );
         }
         assert_eq!(k.len(), 7, "{k:?}");
+    }
+
+    #[test]
+    fn imagination_and_acting_stay_inside_the_trained_positions() {
+        let mut c = pong();
+        c.train.batch_length = 20;
+        c.train.imagine_context = 4;
+        c.train.imagine_horizon = 16;
+        assert!(keys(&c).is_empty());
+        c.train.imagine_horizon = 17;
+        assert_eq!(keys(&c), ["train.imagine_horizon"]);
+        c.train.imagine_horizon = 16;
+        c.train.env_context = 21;
+        assert_eq!(keys(&c), ["train.env_context"]);
     }
 
     #[test]
