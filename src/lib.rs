@@ -13,6 +13,7 @@ pub mod hk_bridge;
 pub mod logging;
 pub mod model;
 pub mod objects;
+pub mod plot;
 pub mod replay;
 pub mod train;
 pub mod video;

@@ -1,4 +1,5 @@
-//! `octorm eval`: play full episodes with a trained agent and report its score.
+//! `octorm eval`: play full episodes with a trained agent and report its score (eval.json and a
+//! histogram of the returns, eval-returns.png, beside the checkpoint).
 
 use crate::agent::Agent;
 use crate::cli::EvalArgs;
@@ -138,6 +139,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     std::fs::write(&out, serde_json::to_vec_pretty(&report)?)
         .with_context(|| format!("cannot write {}", out.display()))?;
     println!("wrote {}", out.display());
+    let hist = ckpt.join("eval-returns.png");
+    let title = format!(
+        "returns of {} episodes at step {} ({})",
+        returns.len(),
+        meta.env_steps,
+        if greedy { "greedy" } else { "sampled" }
+    );
+    crate::plot::return_histogram(&returns, &title, &hist)?;
+    println!("wrote {}", hist.display());
     if let Some(p) = &args.video {
         println!("wrote {}", p.display());
     }

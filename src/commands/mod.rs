@@ -7,4 +7,5 @@ pub mod env;
 pub mod eval;
 pub mod extract;
 pub mod hk_bridge;
+pub mod plot;
 pub mod train;

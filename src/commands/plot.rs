@@ -1,0 +1,133 @@
+//! `octorm plot`: learning curves (episode returns, losses) from run directories as PNG.
+
+use crate::plot::{self, Series};
+use anyhow::Context;
+use clap::Args;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Debug, Args)]
+pub struct PlotArgs {
+    /// Run directories (or their metrics.jsonl files), each drawn as its own curve.
+    #[arg(value_name = "RUN_DIR", required_unless_present = "group")]
+    pub runs: Vec<PathBuf>,
+    /// Runs drawn as one curve (the seeds of one config, say): their mean, with a band from
+    /// the lowest to the highest run. `--group both=runs/s0,runs/s1,runs/s2`; repeatable.
+    #[arg(long, value_name = "NAME=DIR,DIR,...", value_parser = parse_group)]
+    pub group: Vec<Group>,
+    /// Where returns.png and losses.png go (default: the run's directory when one run is
+    /// given, else `plots`).
+    #[arg(long, short, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Smoothing: each point is the mean of the last N episode returns (or logged losses).
+    #[arg(long, value_name = "N", default_value_t = 10,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub window: u32,
+}
+
+/// `--group NAME=DIR,DIR,...`.
+#[derive(Debug, Clone)]
+pub struct Group {
+    pub name: String,
+    pub runs: Vec<PathBuf>,
+}
+
+fn parse_group(s: &str) -> Result<Group, String> {
+    let (name, dirs) = s
+        .split_once('=')
+        .ok_or("expected NAME=DIR,DIR,... (a name for the legend, then its runs)")?;
+    let runs: Vec<PathBuf> = dirs
+        .split(',')
+        .filter(|d| !d.is_empty())
+        .map(PathBuf::from)
+        .collect();
+    if name.trim().is_empty() || runs.is_empty() {
+        return Err("expected NAME=DIR,DIR,... with a name and at least one run".into());
+    }
+    Ok(Group {
+        name: name.trim().to_string(),
+        runs,
+    })
+}
+
+/// A run's name in the legend: its directory's name.
+fn run_label(run: &Path) -> String {
+    let dir = if run.is_file() {
+        run.parent()
+    } else {
+        Some(run)
+    };
+    dir.and_then(Path::file_name).map_or_else(
+        || run.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
+}
+
+pub fn run(args: PlotArgs) -> anyhow::Result<ExitCode> {
+    let read =
+        |run: &Path| plot::read_metrics(&plot::metrics_path(run)).map_err(plot::PlotError::from);
+    let mut series = Vec::new();
+    for run in &args.runs {
+        series.push(Series {
+            label: run_label(run),
+            runs: vec![read(run)?],
+            grouped: false,
+        });
+    }
+    for g in &args.group {
+        series.push(Series {
+            label: g.name.clone(),
+            runs: g.runs.iter().map(|r| read(r)).collect::<Result<_, _>>()?,
+            grouped: true,
+        });
+    }
+    let out = match (&args.out, args.runs.as_slice(), args.group.is_empty()) {
+        (Some(out), _, _) => out.clone(),
+        (None, [run], true) => plot::metrics_path(run)
+            .parent()
+            .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+        _ => PathBuf::from("plots"),
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let written = plot::write_sheets(&series, args.window as usize, &out)?;
+    for w in &written {
+        println!(
+            "wrote {} ({}x{}, {})",
+            w.path.display(),
+            w.size.0,
+            w.size.1,
+            w.what
+        );
+    }
+    if !written.iter().any(|w| w.path.ends_with("returns.png")) {
+        println!("no episode has ended yet: returns.png not written");
+    }
+    if !written.iter().any(|w| w.path.ends_with("losses.png")) {
+        println!("no train step is logged yet: losses.png not written");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn groups_parse() {
+        let g = parse_group("both=runs/a,runs/b,").unwrap();
+        assert_eq!(g.name, "both");
+        assert_eq!(
+            g.runs,
+            vec![PathBuf::from("runs/a"), PathBuf::from("runs/b")]
+        );
+        for bad in ["runs/a", "=runs/a", "x=", "x=,"] {
+            assert!(parse_group(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn labels_are_directory_names() {
+        assert_eq!(run_label(Path::new("runs/catch-both")), "catch-both");
+        assert_eq!(run_label(Path::new("runs/catch-both/")), "catch-both");
+    }
+}
