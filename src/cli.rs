@@ -33,8 +33,12 @@ pub enum Command {
     /// Train an agent: world model and actor-critic, with metrics and checkpoints in a run
     /// directory.
     Train(TrainArgs),
-    /// Score a trained agent over full episodes; writes eval.json and optionally a GIF.
+    /// Score a trained agent over full episodes; writes eval.json, a histogram of the returns
+    /// and optionally a GIF.
     Eval(EvalArgs),
+    /// Draw learning curves from run directories: episode returns (runs overlaid, or seeds
+    /// grouped as mean and band) and losses, as PNG.
+    Plot(commands::plot::PlotArgs),
     /// Time parts of the system (the paper's runtime table).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -191,6 +195,26 @@ pub enum BenchCommand {
     /// Per-frame latency of the configured object extractor on random-policy frames, in total
     /// and per model graph (Cutie, SAM2).
     Extractor(ExtractorBenchArgs),
+    /// The amortised train step as training runs it (world-model update, imagination and
+    /// actor-critic updates per train.imagine_every), per part, and the policy's sample step.
+    TrainStep(TrainStepBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct TrainStepBenchArgs {
+    /// Cases: cpu-both-k2, cpu-visual, cpu-objects-k2, paper-both-k2, small, or all (every case
+    /// but small).
+    #[arg(default_value = "cpu-both-k2")]
+    pub cases: Vec<String>,
+    /// Timed schedule cycles (imagine_every train steps each; the median is reported).
+    #[arg(long, default_value_t = 2)]
+    pub reps: usize,
+    /// Untimed cycles first.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
 }
 
 #[derive(Debug, Args)]
@@ -310,7 +334,7 @@ pub struct DevicesArgs {
 }
 
 /// The process entry point: parses arguments, runs, prints errors, picks the exit code
-/// (0 success, 1 failure, 2 bad usage or bad config).
+/// (0 success, 1 failure, 2 bad usage, bad config or bad input file).
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     crate::logging::init(if cli.quiet {
@@ -329,6 +353,8 @@ pub fn main() -> ExitCode {
                 c.downcast_ref::<ConfigError>().is_some()
                     || c.downcast_ref::<crate::objects::BuildError>()
                         .is_some_and(|e| e.is_config())
+                    || c.downcast_ref::<crate::plot::PlotError>()
+                        .is_some_and(|e| e.is_bad_input())
             }) {
                 ExitCode::from(2)
             } else {
@@ -344,8 +370,10 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Devices(args) => commands::devices::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Plot(args) => commands::plot::run(args),
         Command::Bench(BenchCommand::WorldModel(args)) => commands::bench::world_model(args),
         Command::Bench(BenchCommand::Extractor(args)) => commands::bench::extractor(args),
+        Command::Bench(BenchCommand::TrainStep(args)) => commands::bench::train_step(args),
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Extract(args) => commands::extract::run(args),
         Command::HkBridge(args) => commands::hk_bridge::run(args),

@@ -821,3 +821,31 @@ fn sigkill_at_random_moments_loses_nothing_checkpointed() {
     );
     assert!(check_all() >= 1);
 }
+
+/// The actor-critic schedule's counts on a tiny run: 200 warm steps at a train ratio of 0.25
+/// are 50 world-model updates; every 4th imagines once and updates the actor-critic 4 times
+/// (the default), or every one does both once (`train.imagine_every=1`).
+#[test]
+fn the_schedule_counts_updates_and_imaginations() {
+    use octorm::train::checkpoint;
+    for (every, imaginations, ac_steps) in [("4", 12, 48), ("1", 50, 50)] {
+        let dir = tempfile::tempdir().unwrap();
+        let run_dir = dir.path().join("run");
+        let rd = run_dir.to_str().unwrap();
+        let set = format!("train.imagine_every={every}");
+        let mut args = train_args(rd, "train.total_steps=300");
+        args.extend_from_slice(&["--set", &set]);
+        ok(&octorm(&args));
+        let ckpt = checkpoint::resolve(&run_dir).unwrap();
+        let meta = checkpoint::load_meta(&ckpt).unwrap();
+        assert_eq!(meta.train_steps, 50, "imagine_every={every}");
+        assert_eq!(meta.imaginations, imaginations, "imagine_every={every}");
+        assert_eq!(meta.actor_critic_steps, ac_steps, "imagine_every={every}");
+        let last = metrics(&run_dir)
+            .into_iter()
+            .rfind(|v| v["kind"] == "train")
+            .unwrap();
+        assert_eq!(last["step"], 300);
+        assert_eq!(last["train/imaginations"], imaginations as f64);
+    }
+}

@@ -192,6 +192,40 @@ pub struct Trajectories {
     pub rewards: Tensor<2>,
     /// `[batch, horizon]` 1 where the step is predicted to continue, 0 where it terminates.
     pub continues: Tensor<2>,
+    /// `[batch, horizon]` log-probability of each action under the actor that imagined it.
+    /// Where given, the policy gradient is weighted by the importance ratio of the current
+    /// actor to that one (the reference's off-policy loss, for the later of several updates
+    /// on one imagined batch); where `None`, plain REINFORCE.
+    pub behaviour_log_probs: Option<Tensor<2>>,
+}
+
+impl Trajectories {
+    /// Trajectories `range` of the batch.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> Self {
+        let [_, l1, f] = self.features.dims();
+        let a = self.actions.dims()[1];
+        let l = l1 - 1;
+        Self {
+            features: self.features.clone().slice([range.clone(), 0..l1, 0..f]),
+            actions: self.actions.clone().slice([range.clone(), 0..a]),
+            rewards: self.rewards.clone().slice([range.clone(), 0..l]),
+            continues: self.continues.clone().slice([range.clone(), 0..l]),
+            behaviour_log_probs: self
+                .behaviour_log_probs
+                .as_ref()
+                .map(|p| p.clone().slice([range, 0..l])),
+        }
+    }
+
+    /// Number of trajectories.
+    pub fn len(&self) -> usize {
+        self.features.dims()[0]
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 /// What one actor-critic update reports (metric names as logged).
@@ -264,12 +298,22 @@ impl Agent {
         let l = l1 - 1;
         let features = traj.features.clone().detach();
 
-        let values: Tensor<2> = self.values(&self.nets.critic, features.clone());
+        // One critic pass over every state: its values (detached) give the λ-returns, and the
+        // same logits of the first `l` states are regressed onto them.
+        let bins = cfg.critic_bins;
+        let two_hot = cfg.two_hot();
+        let critic_logits = self
+            .nets
+            .critic
+            .forward(features.clone().reshape([b * l1, f]));
+        let values: Tensor<2> = two_hot
+            .decode(critic_logits.clone().detach())
+            .reshape([b, l1]);
         let slow_values: Tensor<2> = self.values(&self.nets.slow_critic, features.clone());
         let returns = lambda_return(
             traj.rewards.clone(),
             traj.continues.clone(),
-            values.clone().detach(),
+            values.clone(),
             cfg.gamma,
             cfg.lambda,
             cfg.lambda_bootstrap,
@@ -281,21 +325,27 @@ impl Agent {
             slow_values.detach(),
         );
         let scale = self.normalizer.update(&returns);
-        let baseline = values.clone().slice([0..b, 0..l]).detach();
+        let baseline = values.slice([0..b, 0..l]);
         let advantages = (returns.clone() - baseline).div_scalar(scale).detach();
 
         let states = features.slice([0..b, 0..l, 0..f]).reshape([b * l, f]);
-        let logits = self.nets.actor.forward(states.clone());
+        let logits = self.nets.actor.forward(states);
         let log_probs = cfg
             .policy
             .log_prob(logits.clone(), traj.actions.clone(), b * l);
         let entropy = cfg.policy.entropy(logits).mean();
-        let policy_loss = (log_probs * advantages.clone().reshape([b * l]))
-            .mean()
-            .neg();
+        // Off-policy: exp(log π - log π_old) has the gradient ratio · ∇log π, which is
+        // REINFORCE's where the actor has not moved since imagining (ratio 1).
+        let weights = match &traj.behaviour_log_probs {
+            Some(old) => (log_probs - old.clone().detach().reshape([b * l])).exp(),
+            None => log_probs,
+        };
+        let policy_loss = (weights * advantages.clone().reshape([b * l])).mean().neg();
 
-        let critic_logits = self.nets.critic.forward(states);
-        let two_hot = cfg.two_hot();
+        let critic_logits = critic_logits
+            .reshape([b, l1, bins])
+            .slice([0..b, 0..l, 0..bins])
+            .reshape([b * l, bins]);
         let value_loss = two_hot.loss(
             critic_logits.clone(),
             returns.clone().detach().reshape([b * l]),
@@ -511,6 +561,7 @@ mod tests {
             ),
             rewards: Tensor::ones([b, l], &device),
             continues: Tensor::ones([b, l], &device),
+            behaviour_log_probs: None,
         };
         let first = agent.update(&traj);
         for _ in 0..30 {
@@ -537,5 +588,91 @@ mod tests {
         // Entropy of 3 uniform actions is ln 3.
         let e = first.get("actor/entropy").unwrap();
         assert!((e - 3f32.ln()).abs() < 0.2, "{e}");
+    }
+
+    /// The importance-weighted loss has REINFORCE's gradient while the actor is the one that
+    /// imagined (ratio 1), and weights it by the ratio once the actor has moved.
+    #[test]
+    fn the_importance_ratio_is_reinforce_on_policy_and_reweights_off_policy() {
+        let device = Device::flex().autodiff();
+        let cfg = AgentConfig {
+            lr: 1e-3,
+            ..tiny(PolicyKind::Categorical(3))
+        };
+        let (b, l) = (6, 4);
+        device.seed(21);
+        let features = Tensor::<3>::random([b, l + 1, 6], Distribution::Default, &device);
+        let traj = Trajectories {
+            features: features.clone(),
+            actions: Tensor::from_data(
+                TensorData::new((0..b * l).map(|i| (i % 3) as i64).collect(), [b, l]),
+                &device,
+            ),
+            rewards: Tensor::random([b, l], Distribution::Normal(0.0, 1.0), &device),
+            continues: Tensor::ones([b, l], &device),
+            behaviour_log_probs: None,
+        };
+        let first = Agent::new(cfg.clone(), &device);
+        // Three agents with the same weights and fresh optimisers (a module clone shares the
+        // parameter tensors, which an update replaces rather than mutates).
+        let agent_from = |_: u64| Agent {
+            nets: first.nets.clone(),
+            ..Agent::new(cfg.clone(), &device)
+        };
+        let actor_out = |a: &Agent| {
+            let x = features
+                .clone()
+                .slice([0..b, 0..l, 0..6])
+                .reshape([b * l, 6]);
+            a.nets.actor.forward(x).detach()
+        };
+        let diff0 = |a: &Agent, c: &Agent| -> f32 {
+            (actor_out(a) - actor_out(c)).abs().max().into_scalar()
+        };
+        let mut plain = agent_from(5);
+        let mut on_policy = agent_from(5);
+        let mut off_policy = agent_from(5);
+        let logits = actor_out(&plain);
+        assert!(
+            diff0(&plain, &on_policy) == 0.0,
+            "init differs {}",
+            diff0(&plain, &on_policy)
+        );
+        let own = cfg
+            .policy
+            .log_prob(logits, traj.actions.clone(), b * l)
+            .reshape([b, l]);
+        plain.update(&traj);
+        on_policy.update(&Trajectories {
+            behaviour_log_probs: Some(own.clone()),
+            ..traj.clone()
+        });
+        // An actor that had put twice the probability on some actions and half on others.
+        let shift = Tensor::<2>::from_data(
+            TensorData::new(
+                (0..b * l)
+                    .map(|i| if i % 2 == 0 { 2f32.ln() } else { -(2f32.ln()) })
+                    .collect(),
+                [b, l],
+            ),
+            &device,
+        );
+        off_policy.update(&Trajectories {
+            behaviour_log_probs: Some(own + shift),
+            ..traj
+        });
+        let diff = |a: &Agent, c: &Agent| -> f32 {
+            (actor_out(a) - actor_out(c)).abs().max().into_scalar()
+        };
+        assert!(
+            diff(&plain, &on_policy) < 1e-6,
+            "{}",
+            diff(&plain, &on_policy)
+        );
+        assert!(
+            diff(&plain, &off_policy) > 1e-5,
+            "{}",
+            diff(&plain, &off_policy)
+        );
     }
 }

@@ -1,6 +1,6 @@
 //! `octorm bench`: timings in the shape of the paper's runtime table.
 
-use crate::cli::{ExtractorBenchArgs, WorldModelBenchArgs};
+use crate::cli::{ExtractorBenchArgs, TrainStepBenchArgs, WorldModelBenchArgs};
 use crate::model::bench::{BenchOptions, BenchParts, run};
 use anyhow::Context;
 use std::process::ExitCode;
@@ -23,6 +23,23 @@ pub fn world_model(args: WorldModelBenchArgs) -> anyhow::Result<ExitCode> {
         device,
     };
     run(&opts, &mut std::io::stdout().lock())?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Times the amortised train step of each case on a replay of random steps.
+pub fn train_step(args: TrainStepBenchArgs) -> anyhow::Result<ExitCode> {
+    let device = args
+        .device
+        .open()
+        .with_context(|| format!("cannot open device `{}`", args.device))?;
+    println!("device: {}", args.device.concrete());
+    crate::train::bench::run(
+        &args.cases,
+        &device,
+        args.warmup,
+        args.reps,
+        &mut std::io::stdout().lock(),
+    )?;
     Ok(ExitCode::SUCCESS)
 }
 

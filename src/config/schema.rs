@@ -404,9 +404,17 @@ pub struct TrainSection {
     pub warmup_steps: u64,
     pub batch_size: usize,
     pub batch_length: usize,
+    /// Imagined trajectories per actor-critic update.
     pub imagine_batch_size: usize,
     pub imagine_context: usize,
     pub imagine_horizon: usize,
+    /// Actor-critic schedule: every `imagine_every`-th world-model update imagines
+    /// `imagine_every x imagine_batch_size` trajectories in one batch and runs `imagine_every`
+    /// actor-critic updates on its slices, importance-weighted against the actor that imagined
+    /// them. 4 is the reference's code (`ppo_ratio`); 1 is one imagination and one on-policy
+    /// update after every world-model update (the paper's text). Both average one actor-critic
+    /// update per world-model update.
+    pub imagine_every: usize,
     /// Real steps of history the world model sees when acting: 8 in the reference's code
     /// (`eval_context_length`, used in training and evaluation), 16 in the paper's table.
     pub env_context: usize,
@@ -446,6 +454,7 @@ impl Default for TrainSection {
             imagine_batch_size: 512,
             imagine_context: 4,
             imagine_horizon: 16,
+            imagine_every: 4,
             env_context: 8,
             acting_context: ActingContext::default(),
             epsilon: 0.01,

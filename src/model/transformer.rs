@@ -83,40 +83,28 @@ impl AttentionBlock {
     /// - `mask_bias`: `[len, len]`, added to the scores (0 or a large negative number)
     /// - output: `[sequences, len, d_model]`
     pub fn forward(&self, x: Tensor<3>, mask_bias: Option<Tensor<2>>) -> Tensor<3> {
-        self.forward_with_past(x, None, mask_bias).0
+        self.forward_with_cache(x, |k, v| (k, v), mask_bias)
     }
 
-    /// Self-attention of `len` new positions over `past` keys/values followed by their own.
-    /// Returns the output and the keys/values of past and new positions together.
+    /// Self-attention of `len` new positions over earlier keys/values followed by their own:
+    /// `store` takes the new positions' keys and values and returns those of every position to
+    /// attend over (earlier and new), as a cache holds them.
     ///
     /// # Shapes
     /// - `x`: `[sequences, len, d_model]`
-    /// - `past`: `[sequences, heads, past_len, head_dim]` twice
+    /// - `store`: takes `[sequences, heads, len, head_dim]` twice, returns
+    ///   `[sequences, heads, past_len + len, head_dim]` twice
     /// - `mask_bias`: `[len, past_len + len]`
-    /// - output: `[sequences, len, d_model]`, keys/values `[sequences, heads, past_len + len,
-    ///   head_dim]`
-    pub fn forward_with_past(
+    /// - output: `[sequences, len, d_model]`
+    pub fn forward_with_cache(
         &self,
         x: Tensor<3>,
-        past: Option<KeyValues>,
+        store: impl FnOnce(Tensor<4>, Tensor<4>) -> KeyValues,
         mask_bias: Option<Tensor<2>>,
-    ) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
+    ) -> Tensor<3> {
         let (q, k, v) = self.project(x.clone());
-        let (k, v) = match past {
-            Some((pk, pv)) => {
-                let s = q.dims()[0];
-                assert_eq!(
-                    pk.dims()[0],
-                    s,
-                    "cached keys belong to {} sequences, not {s}",
-                    pk.dims()[0]
-                );
-                (Tensor::cat(vec![pk, k], 2), Tensor::cat(vec![pv, v], 2))
-            }
-            None => (k, v),
-        };
-        let y = self.attend(x, q, k.clone(), v.clone(), mask_bias);
-        (y, k, v)
+        let (k, v) = store(k, v);
+        self.attend(x, q, k, v, mask_bias)
     }
 
     /// Outputs of the first `n_out` positions only, each attending over all positions (no
@@ -266,19 +254,27 @@ pub struct SpatialTemporalTransformer {
 
 /// Keys and values of every temporal block for the steps seen so far, per token stream.
 ///
-/// The spatial blocks run within one step and need no cache.
+/// The spatial blocks run within one step and need no cache. Incremental decoding writes each
+/// step's keys and values in place into buffers sized for `max_seq_len` steps, allocated on the
+/// first step: appending by concatenation would copy the whole cache every step.
 #[derive(Debug, Clone)]
 pub struct KvCache {
+    /// Per layer: keys and values `[sequences, heads, capacity, head_dim]`, the first `len`
+    /// positions written.
     layers: Vec<Option<KeyValues>>,
     len: usize,
+    /// Whether to allocate room for `max_seq_len` steps (incremental use) or hold exactly the
+    /// steps of one pass (a full causal pass, where nothing follows).
+    preallocate: bool,
 }
 
 impl KvCache {
-    /// An empty cache for a transformer with `num_layers` layers.
+    /// An empty cache for a transformer with `num_layers` layers, for incremental decoding.
     pub fn new(num_layers: usize) -> Self {
         Self {
             layers: vec![None; num_layers],
             len: 0,
+            preallocate: true,
         }
     }
 
@@ -293,8 +289,11 @@ impl KvCache {
     }
 
     /// Keys and values of layer `layer`, `[batch * slots, heads, steps, head_dim]` each.
-    pub fn layer(&self, layer: usize) -> Option<&KeyValues> {
-        self.layers.get(layer).and_then(Option::as_ref)
+    pub fn layer(&self, layer: usize) -> Option<KeyValues> {
+        let (k, v) = self.layers.get(layer).and_then(Option::as_ref)?;
+        let [s, h, _, dk] = k.dims();
+        let held = [0..s, 0..h, 0..self.len, 0..dk];
+        Some((k.clone().slice(held.clone()), v.clone().slice(held)))
     }
 
     /// The same cache with every tensor cut from the autodiff graph.
@@ -306,7 +305,50 @@ impl KvCache {
                 .map(|kv| kv.map(|(k, v)| (k.detach(), v.detach())))
                 .collect(),
             len: self.len,
+            preallocate: self.preallocate,
         }
+    }
+
+    /// Writes `k`, `v` of `t` new steps of one layer after the `len` held ones and returns the
+    /// keys and values of all `len + t` steps.
+    fn append(&mut self, layer: usize, k: Tensor<4>, v: Tensor<4>, capacity: usize) -> KeyValues {
+        let [s, h, t, dk] = k.dims();
+        let start = self.len;
+        let slot = &mut self.layers[layer];
+        let (ck, cv) = match slot.take() {
+            None if !self.preallocate => (k, v),
+            None => {
+                let device = k.device();
+                let empty = || Tensor::<4>::zeros([s, h, capacity, dk], &device);
+                let at = [0..s, 0..h, 0..t, 0..dk];
+                (
+                    empty().slice_assign(at.clone(), k),
+                    empty().slice_assign(at, v),
+                )
+            }
+            Some((pk, pv)) => {
+                assert_eq!(
+                    pk.dims()[0],
+                    s,
+                    "cached keys belong to {} sequences, not {s}",
+                    pk.dims()[0]
+                );
+                assert!(
+                    pk.dims()[2] >= start + t,
+                    "the cache holds {} steps, {} are asked",
+                    pk.dims()[2],
+                    start + t
+                );
+                // In place while the buffers have no other owner (the views below are gone
+                // by the next step).
+                let at = [0..s, 0..h, start..start + t, 0..dk];
+                (pk.slice_assign(at.clone(), k), pv.slice_assign(at, v))
+            }
+        };
+        let held = [0..s, 0..h, 0..start + t, 0..dk];
+        let out = (ck.clone().slice(held.clone()), cv.clone().slice(held));
+        *slot = Some((ck, cv));
+        out
     }
 }
 
@@ -322,7 +364,10 @@ impl SpatialTemporalTransformer {
     /// - `tokens`: `[batch, time, slots, d_model]`
     /// - output: `[batch, time, slots, d_model]`
     pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
-        let mut cache = KvCache::new(self.layers.len());
+        let mut cache = KvCache {
+            preallocate: false,
+            ..KvCache::new(self.layers.len())
+        };
         self.forward_cached(tokens, &mut cache)
     }
 
@@ -368,16 +413,17 @@ impl SpatialTemporalTransformer {
 
         // A single new step may see every cached step: no mask needed.
         let mask = (t > 1).then(|| causal_mask_bias(t, offset, &device));
-        for (layer, kv) in self.layers.iter().zip(cache.layers.iter_mut()) {
+        for (i, layer) in self.layers.iter().enumerate() {
             x = layer
                 .spatial
                 .forward(x.reshape([b * t, n, d]), None)
                 .reshape([b, t, n, d]);
             let streams = x.swap_dims(1, 2).reshape([b * n, t, d]);
-            let (y, k, v) = layer
-                .temporal
-                .forward_with_past(streams, kv.take(), mask.clone());
-            *kv = Some((k, v));
+            let y = layer.temporal.forward_with_cache(
+                streams,
+                |k, v| cache.append(i, k, v, self.max_seq_len),
+                mask.clone(),
+            );
             x = y.reshape([b, n, t, d]).swap_dims(1, 2);
         }
         cache.len += t;
@@ -457,6 +503,9 @@ mod tests {
         // Keys and values are kept per token stream (batch x slots), per head, per step.
         let (k, v) = cache.layer(1).unwrap();
         assert_eq!(k.dims(), [2 * 3, 4, 7, 4]);
+        // Written in place into buffers with room for max_seq_len steps.
+        let buffer = cache.layers[1].as_ref().unwrap().0.dims();
+        assert_eq!(buffer[2], model.max_seq_len);
         assert_eq!(v.dims(), [2 * 3, 4, 7, 4]);
         let incremental = Tensor::cat(parts, 1);
         let diff = max_abs_diff(full.clone(), incremental);

@@ -1,7 +1,18 @@
 //! The training loop (SPEC.md section 5), in the order it runs: act in the environment and
-//! store the step; every `1 / train_ratio` steps update the world model on replayed sequences,
-//! imagine trajectories from replayed context, update the actor-critic on them; checkpoint.
+//! store the step; every `1 / train_ratio` steps take one train step ([`train_step`]); checkpoint.
+//!
+//! A train step is a world-model update on `batch_size x batch_length` replayed steps. The
+//! actor-critic follows the reference's code (`Agent.update`, `ppo_ratio` = 4) by default:
+//! on every `train.imagine_every`-th world-model update (n = 4) it imagines
+//! `n x imagine_batch_size` trajectories of `imagine_horizon` steps from replayed contexts of
+//! `imagine_context` steps, in one batch, and runs n updates, one on each `imagine_batch_size`
+//! slice, with the policy loss `-E[exp(log π - log π_old) · A]` (π_old: the actor that
+//! imagined; ratio 1 on the first update, unclipped). SPEC.md and the paper's text describe one
+//! imagination and one REINFORCE update per world-model update: `train.imagine_every = 1`.
+//! Both average one actor-critic update per world-model update; the reference's schedule
+//! imagines four times fewer, four times larger batches.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod run_dir;
 pub mod session;
@@ -359,10 +370,11 @@ pub fn imagine(
     let mut state = wm.start_imagination(&obs, actions);
     let mut features = vec![wm.state_features(&state)];
     let (mut acts, mut rewards, mut conts) = (Vec::new(), Vec::new(), Vec::new());
+    let mut log_probs = Vec::new();
     for _ in 0..horizon {
         let logits = actor.forward(features.last().expect("one state").clone());
         // The actor-critic takes the sampled keys as 0/1 values; the world model their bitmask.
-        let sampled = policy.sample(logits);
+        let sampled = policy.sample(logits.clone());
         let a = match policy {
             PolicyKind::Categorical(_) => sampled.clone().reshape([n]),
             PolicyKind::MultiBinary(_) => WorldModel::key_bitmask(sampled.clone()),
@@ -372,7 +384,9 @@ pub fn imagine(
             PolicyKind::Categorical(_) => 1,
             PolicyKind::MultiBinary(keys) => keys,
         };
-        acts.push(sampled.reshape([n, width]));
+        let sampled = sampled.reshape([n, width]);
+        log_probs.push(policy.log_prob(logits, sampled.clone(), n).reshape([n, 1]));
+        acts.push(sampled);
         rewards.push(step.reward.reshape([n, 1]));
         // Binary continuation, as the reference: the step terminates where p > 0.5.
         conts.push(
@@ -389,7 +403,112 @@ pub fn imagine(
         actions: Tensor::cat(acts, 1),
         rewards: Tensor::cat(rewards, 1),
         continues: Tensor::cat(conts, 1),
+        behaviour_log_probs: Some(Tensor::cat(log_probs, 1)),
     }
+}
+
+/// Why a train step stopped.
+enum StepFailure {
+    /// This loss or actor-critic value is NaN or infinite.
+    NonFinite(&'static str),
+    Replay(anyhow::Error),
+}
+
+/// What one train step did.
+struct StepReport {
+    world_model: crate::model::WorldModelStats,
+    /// The last actor-critic update's stats, on the steps that update it.
+    actor_critic: Option<crate::agent::AgentStats>,
+    /// Seconds in the world-model update, imagination and the actor-critic updates.
+    seconds: [f64; 3],
+}
+
+/// One train step per the schedule (`train.imagine_every` = n): a world-model update on a
+/// replayed batch of `batch_size x batch_length`; on every n-th, `n x imagine_batch_size`
+/// trajectories imagined in one batch from replayed contexts, then n actor-critic updates, one
+/// per `imagine_batch_size` slice, each importance-weighted against the actor that imagined
+/// the batch (the first update is on-policy, ratio 1). This is the reference's
+/// `Agent.update` with `ppo_ratio` = n; n = 1 is one imagination and one REINFORCE update per
+/// world-model update. Counts go into `meta`. The error names a non-finite loss.
+#[allow(clippy::too_many_arguments)]
+fn train_step(
+    wm: WorldModel,
+    wm_optim: &mut WorldModelOptimizer,
+    agent: &mut Agent,
+    replay: &ReplayBuffer,
+    rng: &mut ChaCha8Rng,
+    t: &crate::config::TrainSection,
+    meta: &mut Meta,
+    inject_nan: bool,
+    device: &Device,
+) -> (WorldModel, Result<StepReport, StepFailure>) {
+    let wm_cfg = wm.config().clone();
+    let t0 = Instant::now();
+    let batch = match replay.sample(t.batch_size, t.batch_length, rng) {
+        Ok(b) => b,
+        Err(e) => return (wm, Err(StepFailure::Replay(e.into()))),
+    };
+    let mut model_batch = to_model_batch(&batch, &wm_cfg, &device.clone().autodiff());
+    if inject_nan {
+        model_batch.rewards = model_batch.rewards.mul_scalar(f32::NAN);
+    }
+    let (wm, stats) = wm_optim.step(wm, &model_batch);
+    meta.train_steps += 1;
+    let t_wm = t0.elapsed().as_secs_f64();
+    if let Some(name) = finite(&stats.losses) {
+        return (wm, Err(StepFailure::NonFinite(name)));
+    }
+    let n = t.imagine_every.max(1);
+    if !meta.train_steps.is_multiple_of(n as u64) {
+        let report = StepReport {
+            world_model: stats,
+            actor_critic: None,
+            seconds: [t_wm, 0.0, 0.0],
+        };
+        return (wm, Ok(report));
+    }
+    let b = t.imagine_batch_size;
+    let context = match replay.sample(n * b, t.imagine_context, rng) {
+        Ok(c) => c,
+        Err(e) => return (wm, Err(StepFailure::Replay(e.into()))),
+    };
+    let traj = imagine(
+        &wm.valid(),
+        &agent.nets.actor.valid(),
+        agent.config.policy,
+        &context,
+        t.imagine_horizon,
+        device,
+    );
+    meta.imaginations += 1;
+    let traj = Trajectories {
+        features: traj.features.autodiff(),
+        actions: traj.actions.autodiff(),
+        rewards: traj.rewards.autodiff(),
+        continues: traj.continues.autodiff(),
+        // One update per imagination needs no ratio: it would be 1.
+        behaviour_log_probs: traj
+            .behaviour_log_probs
+            .filter(|_| n > 1)
+            .map(|p| p.autodiff()),
+    };
+    let t_imagine = t0.elapsed().as_secs_f64();
+    let mut last = None;
+    for i in 0..n {
+        let ac = agent.update(&traj.slice(i * b..(i + 1) * b));
+        meta.actor_critic_steps += 1;
+        if let Some(name) = finite(&ac.values) {
+            return (wm, Err(StepFailure::NonFinite(name)));
+        }
+        last = Some(ac);
+    }
+    let t_all = t0.elapsed().as_secs_f64();
+    let report = StepReport {
+        world_model: stats,
+        actor_critic: last,
+        seconds: [t_wm, t_imagine - t_wm, t_all - t_imagine],
+    };
+    (wm, Ok(report))
 }
 
 fn finite(stats: &[(&'static str, f32)]) -> Option<&'static str> {
@@ -479,6 +598,8 @@ pub fn train(
             version: checkpoint::VERSION,
             env_steps: 0,
             train_steps: 0,
+            imaginations: 0,
+            actor_critic_steps: 0,
             episodes: 0,
             config: resolved_toml.to_string(),
             world_model: wm_cfg.clone(),
@@ -539,6 +660,8 @@ pub fn train(
     // Seconds in the three parts of the train steps since the last log line.
     let mut part_time = [0f64; 3];
     let mut part_steps = 0u64;
+    // The actor-critic's latest stats: it updates on every `imagine_every`-th train step only.
+    let mut last_ac: Option<crate::agent::AgentStats> = None;
     let mut interrupted = false;
 
     while meta.env_steps < t.total_steps {
@@ -617,47 +740,39 @@ pub fn train(
         }
         while meta.train_debt >= 1.0 {
             meta.train_debt -= 1.0;
-            let t1 = Instant::now();
-            let batch = replay.sample(t.batch_size, t.batch_length, &mut rng)?;
-            let mut model_batch = to_model_batch(&batch, &wm_cfg, &device);
-            if opts.inject_nan_at == Some(meta.train_steps) {
-                model_batch.rewards = model_batch.rewards.mul_scalar(f32::NAN);
-            }
-            let (w, stats) = wm_optim.step(wm, &model_batch);
-            wm = w;
-            let t_wm = t1.elapsed().as_secs_f64();
-            ep.probes.extend(stats.reward_probe);
-            if let Some(name) = finite(&stats.losses) {
-                bail!(non_finite(name, meta.env_steps, &last_ckpt));
-            }
-            let context = replay.sample(t.imagine_batch_size, t.imagine_context, &mut rng)?;
-            let traj = imagine(
-                &wm.valid(),
-                &agent.nets.actor.valid(),
-                agent.config.policy,
-                &context,
-                t.imagine_horizon,
+            let inject_nan = opts.inject_nan_at == Some(meta.train_steps);
+            let (w, report) = train_step(
+                wm,
+                &mut wm_optim,
+                &mut agent,
+                &replay,
+                &mut rng,
+                t,
+                &mut meta,
+                inject_nan,
                 &opts.device,
             );
-            let traj = Trajectories {
-                features: traj.features.autodiff(),
-                actions: traj.actions.autodiff(),
-                rewards: traj.rewards.autodiff(),
-                continues: traj.continues.autodiff(),
+            wm = w;
+            let report = match report {
+                Ok(r) => r,
+                Err(StepFailure::NonFinite(name)) => {
+                    bail!(non_finite(name, meta.env_steps, &last_ckpt))
+                }
+                Err(StepFailure::Replay(e)) => return Err(e),
             };
-            let t_imagine = t1.elapsed().as_secs_f64();
-            let ac = agent.update(&traj);
-            if let Some(name) = finite(&ac.values) {
-                bail!(non_finite(name, meta.env_steps, &last_ckpt));
+            let stats = report.world_model;
+            ep.probes.extend(stats.reward_probe);
+            if let Some(ac) = report.actor_critic {
+                last_ac = Some(ac);
             }
-            meta.train_steps += 1;
-            let t_all = t1.elapsed().as_secs_f64();
-            train_time += t_all;
-            part_time[0] += t_wm;
-            part_time[1] += t_imagine - t_wm;
-            part_time[2] += t_all - t_imagine;
+            train_time += report.seconds.iter().sum::<f64>();
+            for (total, secs) in part_time.iter_mut().zip(report.seconds) {
+                *total += secs;
+            }
             part_steps += 1;
-            if meta.train_steps % config.logging.log_every.max(1) == 0 || meta.train_steps == 1 {
+            // The first line once the actor-critic has updated, then every `log_every`.
+            let first = meta.train_steps == t.imagine_every.max(1) as u64;
+            if meta.train_steps % config.logging.log_every.max(1) == 0 || first {
                 let mut values: Vec<(&str, f64)> = stats
                     .losses
                     .iter()
@@ -670,7 +785,11 @@ pub fn train(
                     values.extend(p.to_scalars().iter().map(|(n, v)| (*n, f64::from(*v))));
                 }
                 ep.probes.clear();
-                values.extend(ac.values.iter().map(|(n, v)| (*n, f64::from(*v))));
+                if let Some(ac) = &last_ac {
+                    values.extend(ac.values.iter().map(|(n, v)| (*n, f64::from(*v))));
+                }
+                values.push(("train/imaginations", meta.imaginations as f64));
+                values.push(("train/actor_critic_steps", meta.actor_critic_steps as f64));
                 let elapsed = started.elapsed().as_secs_f64().max(1e-9);
                 values.push((
                     "env/steps_per_second",

@@ -1,0 +1,392 @@
+//! `octorm bench train-step`: the amortised train step exactly as the training loop runs it
+//! ([`train_step`](super::train_step) on a replay of random steps), per part and in total, and
+//! the policy's sample step, in the shape of the paper's runtime table.
+//!
+//! One amortised step is one world-model update plus `1 / imagine_every` of an imagination and
+//! of its `imagine_every` actor-critic updates: the mean over whole schedule cycles.
+
+use std::io::Write;
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::module::Module;
+use burn::tensor::Device;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::checkpoint::{self, Meta};
+use super::{Actor, settings, single_observation, train_step};
+use crate::agent::Agent;
+use crate::config::{Config, Modules};
+use crate::env::ActionSpace;
+use crate::model::WorldModelOptimizer;
+use crate::replay::{ReplayBuffer, Transition};
+
+/// One configuration to time: the paper's model on a synthetic replay.
+#[derive(Debug, Clone)]
+pub struct TrainStepCase {
+    pub name: &'static str,
+    pub description: &'static str,
+    pub config: Config,
+    /// Feature length of each object (2048: the paper's Cutie features).
+    pub obj_dim: usize,
+    pub actions: usize,
+}
+
+fn paper_case(
+    name: &'static str,
+    description: &'static str,
+    modules: Modules,
+    objects: usize,
+    batch: usize,
+    imagine: usize,
+) -> TrainStepCase {
+    let mut config = Config::default();
+    config.world_model.modules = modules;
+    config.objects.names = (0..objects).map(|i| format!("object{i}")).collect();
+    config.train.batch_size = batch;
+    config.train.imagine_batch_size = imagine;
+    TrainStepCase {
+        name,
+        description,
+        config,
+        obj_dim: 2048,
+        actions: 18,
+    }
+}
+
+/// The known cases: the reference's "cpu" shape (world-model batch 16 x 32, imagination
+/// 4 x 128) for both modules, visual only and objects only, the paper's shape (32 x 32,
+/// 4 x 512), and a tiny one that runs in seconds (for tests).
+pub fn cases() -> Vec<TrainStepCase> {
+    let mut small = paper_case("small", "a tiny model (test size)", Modules::Both, 2, 4, 8);
+    let c = &mut small.config;
+    c.train.batch_length = 8;
+    c.train.imagine_context = 2;
+    c.train.imagine_horizon = 4;
+    c.train.env_context = 4;
+    c.world_model.d_model = 32;
+    c.world_model.ffn_hidden = 64;
+    c.world_model.num_heads = 2;
+    c.world_model.object_hidden = 32;
+    c.world_model.object_embed = 16;
+    c.world_model.visual_channels = 4;
+    c.world_model.max_seq_len = 16;
+    c.agent.hidden = 32;
+    c.agent.layers = 1;
+    small.obj_dim = 16;
+    vec![
+        paper_case(
+            "cpu-both-k2",
+            "the reference's cpu shape, objects + visual, K = 2",
+            Modules::Both,
+            2,
+            16,
+            128,
+        ),
+        paper_case(
+            "cpu-visual",
+            "the reference's cpu shape, visual only (STORM)",
+            Modules::Visual,
+            0,
+            16,
+            128,
+        ),
+        paper_case(
+            "cpu-objects-k2",
+            "the reference's cpu shape, objects only, K = 2",
+            Modules::Objects,
+            2,
+            16,
+            128,
+        ),
+        paper_case(
+            "paper-both-k2",
+            "the paper's shape, objects + visual, K = 2",
+            Modules::Both,
+            2,
+            32,
+            512,
+        ),
+        small,
+    ]
+}
+
+/// What one case measured (milliseconds, medians over cycles).
+#[derive(Debug, Clone)]
+pub struct TrainStepResult {
+    pub case: &'static str,
+    /// `(part, ms)`: per world-model update, per imagination, per actor-critic update, the
+    /// amortised train step and the policy's sample step.
+    pub parts: Vec<(&'static str, f64)>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// A replay of `steps` random transitions in episodes of 200 steps.
+fn random_replay(c: &Config, obj_dim: usize, actions: usize, steps: usize) -> ReplayBuffer {
+    let cfg = settings::replay_config(c, obj_dim);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut replay = ReplayBuffer::new(cfg.clone());
+    let s = cfg.image_size;
+    for i in 0..steps {
+        let frame: Vec<u8> = (0..s * s * 3).map(|_| rng.random()).collect();
+        let objects: Vec<f32> = (0..cfg.num_objects * cfg.obj_dim)
+            .map(|_| rng.random::<f32>() - 0.5)
+            .collect();
+        let presence = vec![true; cfg.num_objects];
+        replay
+            .push(Transition {
+                frame: &frame,
+                objects: &objects,
+                presence: &presence,
+                action: rng.random_range(0..actions as u32),
+                reward: if rng.random::<f64>() < 0.05 { 1.0 } else { 0.0 },
+                terminated: i % 200 == 199,
+                life_lost: false,
+                first: i % 200 == 0,
+            })
+            .expect("random transitions fit the replay");
+    }
+    replay
+}
+
+/// Times one case: `warmup` untimed and `reps` timed schedule cycles, and as many policy steps
+/// as the acting context is long (after filling it).
+pub fn run_case(
+    case: &TrainStepCase,
+    device: &Device,
+    warmup: usize,
+    reps: usize,
+) -> anyhow::Result<TrainStepResult> {
+    let c = &case.config;
+    let t = &c.train;
+    let space = ActionSpace::Discrete(case.actions);
+    let wm_cfg = settings::world_model_config(c, space, case.obj_dim);
+    wm_cfg
+        .validate()
+        .with_context(|| format!("bench case {}", case.name))?;
+    let agent_cfg = settings::agent_config(c, wm_cfg.feature_dim(), space);
+    device.seed(0);
+    let train_device = device.clone().autodiff();
+    let mut wm = wm_cfg.init(&train_device);
+    let mut wm_optim = WorldModelOptimizer::new(&wm_cfg);
+    let mut agent = Agent::new(agent_cfg.clone(), &train_device);
+    let steps = (t.batch_length * 4).max(1000);
+    let replay = random_replay(c, case.obj_dim, case.actions, steps);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut meta = Meta {
+        format: checkpoint::FORMAT.into(),
+        version: checkpoint::VERSION,
+        env_steps: 0,
+        train_steps: 0,
+        imaginations: 0,
+        actor_critic_steps: 0,
+        episodes: 0,
+        config: String::new(),
+        world_model: wm_cfg.clone(),
+        agent: agent_cfg,
+        normalizer: agent.normalizer.clone(),
+        rng: rng.clone(),
+        train_debt: 0.0,
+        files: Default::default(),
+        self_sha256: String::new(),
+    };
+    let n = t.imagine_every.max(1);
+    let (mut wm_ms, mut imagine_ms, mut ac_ms, mut cycle_ms) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for cycle in 0..warmup + reps.max(1) {
+        let mut total = [0f64; 3];
+        let started = Instant::now();
+        for _ in 0..n {
+            let (w, report) = train_step(
+                wm,
+                &mut wm_optim,
+                &mut agent,
+                &replay,
+                &mut rng,
+                t,
+                &mut meta,
+                false,
+                device,
+            );
+            wm = w;
+            let report = match report {
+                Ok(r) => r,
+                Err(super::StepFailure::NonFinite(name)) => {
+                    anyhow::bail!("{name} is not finite in bench case {}", case.name)
+                }
+                Err(super::StepFailure::Replay(e)) => return Err(e),
+            };
+            for (sum, s) in total.iter_mut().zip(report.seconds) {
+                *sum += s;
+            }
+        }
+        if cycle >= warmup {
+            cycle_ms.push(started.elapsed().as_secs_f64() * 1e3 / n as f64);
+            wm_ms.push(total[0] * 1e3 / n as f64);
+            imagine_ms.push(total[1] * 1e3);
+            ac_ms.push(total[2] * 1e3 / n as f64);
+        }
+    }
+
+    // The policy's sample step as acting runs it: the acting context through the world model,
+    // then the actor.
+    let wm_v = wm.valid();
+    let agent_v = Agent {
+        nets: agent.nets.valid(),
+        ..Agent::new(agent.config.clone(), device)
+    };
+    let mut actor = Actor::new(t.env_context, t.acting_context);
+    let mut policy_ms = Vec::new();
+    let mut act_rng = ChaCha8Rng::seed_from_u64(3);
+    let side = wm_cfg.image_size;
+    let k = if wm_cfg.modules.has_objects() {
+        wm_cfg.num_objects
+    } else {
+        0
+    };
+    for i in 0..(t.env_context + 4 + warmup + reps.max(1)) {
+        let perceived = super::Perceived {
+            frame: (0..side * side * 3).map(|_| act_rng.random()).collect(),
+            objects: (0..k * wm_cfg.obj_dim)
+                .map(|_| act_rng.random::<f32>() - 0.5)
+                .collect(),
+            presence: vec![true; k],
+        };
+        let obs = single_observation(&perceived, &wm_cfg, device);
+        let start = Instant::now();
+        // An episode's first step is a NOOP, as in training: the actor needs a history.
+        let (action, latents) = if i == 0 {
+            (0, None)
+        } else {
+            actor.act(&wm_v, &agent_v, &obs, &mut act_rng, false)
+        };
+        let ms = start.elapsed().as_secs_f64() * 1e3;
+        actor.record(&wm_v, obs, latents, action as i64);
+        if i >= t.env_context + 4 + warmup {
+            policy_ms.push(ms);
+        }
+    }
+    let amortised = median(cycle_ms);
+    Ok(TrainStepResult {
+        case: case.name,
+        parts: vec![
+            ("world_model_update", median(wm_ms)),
+            ("imagination", median(imagine_ms)),
+            ("actor_critic_update", median(ac_ms)),
+            ("amortised_train_step", amortised),
+            ("policy_sample_step", median(policy_ms)),
+        ],
+    })
+}
+
+/// Runs the named cases (`"all"`: every case but `small`) and writes each case's figures and
+/// then a `part,<case>,...` table in milliseconds to `out`.
+pub fn run(
+    names: &[String],
+    device: &Device,
+    warmup: usize,
+    reps: usize,
+    out: &mut impl Write,
+) -> anyhow::Result<Vec<TrainStepResult>> {
+    let all = cases();
+    let selected: Vec<&TrainStepCase> = if names.iter().any(|n| n == "all") {
+        all.iter().filter(|c| c.name != "small").collect()
+    } else {
+        names
+            .iter()
+            .map(|name| {
+                all.iter().find(|c| c.name == name).ok_or_else(|| {
+                    let known: Vec<&str> = all.iter().map(|c| c.name).collect();
+                    anyhow::anyhow!(
+                        "unknown bench case {name:?} (known: {}, all)",
+                        known.join(", ")
+                    )
+                })
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+    let mut results = Vec::new();
+    for case in selected {
+        let t = &case.config.train;
+        writeln!(
+            out,
+            "# {}: {}; world model {}x{}, imagination {} x {}x{} every {} updates after {} context steps; acting context {}; {} timed cycles (median ms)",
+            case.name,
+            case.description,
+            t.batch_size,
+            t.batch_length,
+            t.imagine_every,
+            t.imagine_batch_size,
+            t.imagine_horizon,
+            t.imagine_every,
+            t.imagine_context,
+            t.env_context,
+            reps.max(1)
+        )?;
+        let r = run_case(case, device, warmup, reps)?;
+        for (part, ms) in &r.parts {
+            writeln!(out, "#   {part}: {ms:.1} ms")?;
+        }
+        out.flush()?;
+        results.push(r);
+    }
+    if let Some(first) = results.first() {
+        let header: Vec<&str> = results.iter().map(|r| r.case).collect();
+        writeln!(out, "part,{}", header.join(","))?;
+        for (i, (part, _)) in first.parts.iter().enumerate() {
+            let row: Vec<String> = results
+                .iter()
+                .map(|r| format!("{:.1}", r.parts[i].1))
+                .collect();
+            writeln!(out, "{part},{}", row.join(","))?;
+        }
+    }
+    Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_small_case_times_every_part_and_unknown_names_are_refused() {
+        let mut out = Vec::new();
+        let r = run(&["small".into()], &Device::flex(), 0, 1, &mut out).unwrap();
+        let parts: Vec<&str> = r[0].parts.iter().map(|p| p.0).collect();
+        assert_eq!(
+            parts,
+            [
+                "world_model_update",
+                "imagination",
+                "actor_critic_update",
+                "amortised_train_step",
+                "policy_sample_step"
+            ]
+        );
+        assert!(r[0].parts.iter().all(|p| p.1 > 0.0), "{:?}", r[0].parts);
+        let text = String::from_utf8(out).unwrap();
+        assert!(text.contains("part,small"), "{text}");
+        assert!(run(&["nope".into()], &Device::flex(), 0, 1, &mut Vec::new()).is_err());
+    }
+
+    #[test]
+    fn every_case_is_a_valid_model_inside_its_trained_positions() {
+        for case in cases() {
+            let space = ActionSpace::Discrete(case.actions);
+            let wm = settings::world_model_config(&case.config, space, case.obj_dim);
+            wm.validate().unwrap();
+            let t = &case.config.train;
+            assert!(
+                t.imagine_context + t.imagine_horizon <= t.batch_length,
+                "{}",
+                case.name
+            );
+            assert!(t.batch_length <= wm.max_seq_len, "{}", case.name);
+        }
+    }
+}
