@@ -26,6 +26,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod conv;
 pub mod error;
 pub mod heads;
 pub mod latent;

@@ -170,7 +170,7 @@ impl VisualVae {
         );
         let mut x = frames.reshape([b * t, c, h, w]);
         for (conv, norm) in self.encoder_convs.iter().zip(&self.encoder_norms) {
-            x = silu(norm.forward(conv.forward(x)));
+            x = silu(norm.forward(super::conv::conv2d(conv, x)));
         }
         let flat = self.last_channels * self.final_width * self.final_width;
         let logits = self.posterior_logits.forward(x.reshape([b * t, flat]));
@@ -194,12 +194,10 @@ impl VisualVae {
             .reshape([b * t, self.last_channels, fw, fw]);
         let mut x = silu(self.decoder_in_norm.forward(x));
         for (conv, norm) in self.decoder_convs.iter().zip(&self.decoder_norms) {
-            x = silu(norm.forward(conv.forward(x)));
+            x = silu(norm.forward(super::conv::conv_transpose2d(conv, x)));
         }
         let s = self.image_size;
-        self.decoder_out
-            .forward(x)
-            .reshape([b, t, self.channels, s, s])
+        super::conv::conv_transpose2d(&self.decoder_out, x).reshape([b, t, self.channels, s, s])
     }
 }
 

@@ -1,0 +1,916 @@
+//! Strided convolutions with their own backward pass on the CPU (burn-flex), registered with
+//! autodiff as a backend extension.
+//!
+//! burn-flex computes a convolution's forward pass with im2col and gemm but has no backward of
+//! its own: burn's generic fallback takes the weight gradient as a convolution whose kernel is
+//! the whole output gradient (batch and channels swapped), and the input gradient as a
+//! transposed convolution. At the visual VAE's shapes that made a world-model step several
+//! times slower than PyTorch on the CPU.
+//!
+//! Here the two gradients are each one gemm per chunk of frames, with the same `im2col` layout
+//! for both directions (`[c_in * k * k, pixels]`, one row per kernel tap):
+//!
+//! - weight gradient: `dW [c_out, c_in k k] += dY [c_out, pixels] · im2col(X)ᵀ`;
+//! - input gradient: `cols = Wᵀ [c_in k k, c_out] · dY [c_out, pixels]`, then `col2im` adds
+//!   each tap back onto the input pixel it read.
+//!
+//! A transposed convolution is the same three operations with the roles exchanged: its forward
+//! pass is the input gradient above, its input gradient is flex's (fast) convolution forward,
+//! and its weight gradient is the weight gradient above with input and output swapped.
+//!
+//! [`conv2d`] and [`conv_transpose2d`] take burn's own modules, so parameters, initialisation
+//! and checkpoints are unchanged; other backends, other dtypes and shapes outside these
+//! kernels (dilation, groups, asymmetric padding, output padding) run burn's own forward.
+//!
+//! Measured (`cargo bench --bench conv`), burn's fallback backward turned out not to be the slow
+//! path its structure suggests: at the VAE's wide layers it runs at the same ~23 GFLOP/s as
+//! these gemms, about a third of what the gemm crate reaches on one large product here (69
+//! GFLOP/s). Only the 3-channel (image) layers gain, so only they take these kernels.
+
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::{ConvOptions, ModuleOps};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::{Conv2d, ConvTranspose2d};
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// Convolutions whose gradients are gemms (see the module doc). Square kernels and strides,
+/// symmetric padding, no dilation or groups, no bias (added outside, where autodiff has it).
+#[backend_extension(Flex, Autodiff)]
+pub trait GemmConv: Backend {
+    /// `[b, c_in, h, w]` with weight `[c_out, c_in, k, k]` to `[b, c_out, h_out, w_out]`.
+    fn gemm_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// `[b, c_in, h, w]` with weight `[c_in, c_out, k, k]` to `[b, c_out, h_out, w_out]`.
+    fn gemm_conv_transpose2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// The gradient of a convolution's input `[b, c_in, height, width]` from the gradient of
+    /// its output `grad` `[b, c_out, h_out, w_out]` and its weight `[c_out, c_in, k, k]`.
+    fn gemm_conv_input_grad(
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        height: usize,
+        width: usize,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// The gradient of a convolution's weight `[c_out, c_in, kernel, kernel]` from its input
+    /// `x` `[b, c_in, h, w]` and the gradient of its output `grad` `[b, c_out, h_out, w_out]`.
+    fn gemm_conv_weight_grad(
+        x: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+}
+
+impl GemmConv for Flex {
+    fn gemm_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        Flex::conv2d(
+            x,
+            weight,
+            None,
+            ConvOptions::new([stride; 2], [padding; 2], [1, 1], 1),
+        )
+    }
+
+    fn gemm_conv_transpose2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let [_, _, h, w] = dims4(&x);
+        let k = weight.shape()[2];
+        let out_h = (h - 1) * stride + k - 2 * padding;
+        let out_w = (w - 1) * stride + k - 2 * padding;
+        input_grad(&weight, &x, out_h, out_w, stride, padding)
+    }
+
+    fn gemm_conv_input_grad(
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        height: usize,
+        width: usize,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        input_grad(&weight, &grad, height, width, stride, padding)
+    }
+
+    fn gemm_conv_weight_grad(
+        x: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        weight_grad(&x, &grad, kernel, stride, padding)
+    }
+}
+
+#[derive(Debug)]
+struct ConvBackward;
+
+impl<B: Backend + GemmConv> Backward<B, 2> for ConvBackward {
+    type State = (NodeId, NodeId, usize, usize);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_w] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, w_state, stride, padding) = ops.state;
+        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+        let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(w_state);
+        if let Some(node) = node_x {
+            let shape = x.shape();
+            let g = B::gemm_conv_input_grad(
+                weight.clone(),
+                grad.clone(),
+                shape[2],
+                shape[3],
+                stride,
+                padding,
+            );
+            grads.register::<B>(node.id, g);
+        }
+        if let Some(node) = node_w {
+            let k = weight.shape()[2];
+            grads.register::<B>(
+                node.id,
+                B::gemm_conv_weight_grad(x, grad, k, stride, padding),
+            );
+        }
+    }
+}
+
+#[derive(Debug)]
+struct ConvTransposeBackward;
+
+impl<B: Backend + GemmConv> Backward<B, 2> for ConvTransposeBackward {
+    type State = (NodeId, NodeId, usize, usize);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_w] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, w_state, stride, padding) = ops.state;
+        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+        let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(w_state);
+        if let Some(node) = node_x {
+            // The transposed convolution's input gradient is the convolution of its output
+            // gradient with the same weight.
+            grads.register::<B>(
+                node.id,
+                B::gemm_conv2d(grad.clone(), weight.clone(), stride, padding),
+            );
+        }
+        if let Some(node) = node_w {
+            let k = weight.shape()[2];
+            // Input and output exchange roles: the taps read the output gradient.
+            grads.register::<B>(
+                node.id,
+                B::gemm_conv_weight_grad(grad, x, k, stride, padding),
+            );
+        }
+    }
+}
+
+impl<B: Backend + GemmConv, C: CheckpointStrategy> GemmConv for Autodiff<B, C> {
+    fn gemm_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        match ConvBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let xs = prep.checkpoint(&x);
+                let ws = prep.checkpoint(&weight);
+                let out =
+                    B::gemm_conv2d(x.into_primitive(), weight.into_primitive(), stride, padding);
+                prep.finish((xs, ws, stride, padding), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::gemm_conv2d(
+                x.into_primitive(),
+                weight.into_primitive(),
+                stride,
+                padding,
+            )),
+        }
+    }
+
+    fn gemm_conv_transpose2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        match ConvTransposeBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let xs = prep.checkpoint(&x);
+                let ws = prep.checkpoint(&weight);
+                let out = B::gemm_conv_transpose2d(
+                    x.into_primitive(),
+                    weight.into_primitive(),
+                    stride,
+                    padding,
+                );
+                prep.finish((xs, ws, stride, padding), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::gemm_conv_transpose2d(
+                x.into_primitive(),
+                weight.into_primitive(),
+                stride,
+                padding,
+            )),
+        }
+    }
+
+    // The gradients themselves are not differentiated again (see `SecondOrder`).
+    fn gemm_conv_input_grad(
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        height: usize,
+        width: usize,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let kind = SecondOrder
+            .prepare::<C>([weight.node(), grad.node()])
+            .compute_bound()
+            .stateful();
+        let out = B::gemm_conv_input_grad(
+            weight.into_primitive(),
+            grad.into_primitive(),
+            height,
+            width,
+            stride,
+            padding,
+        );
+        match kind {
+            OpsKind::Tracked(prep) => prep.finish((), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
+    fn gemm_conv_weight_grad(
+        x: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let kind = SecondOrder
+            .prepare::<C>([x.node(), grad.node()])
+            .compute_bound()
+            .stateful();
+        let out = B::gemm_conv_weight_grad(
+            x.into_primitive(),
+            grad.into_primitive(),
+            kernel,
+            stride,
+            padding,
+        );
+        match kind {
+            OpsKind::Tracked(prep) => prep.finish((), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
+
+/// The backward of the gradient kernels themselves: octorm never takes second-order gradients,
+/// so reaching it is a bug to report rather than a silently wrong zero.
+#[derive(Debug)]
+struct SecondOrder;
+
+impl<B: Backend> Backward<B, 2> for SecondOrder {
+    type State = ();
+
+    fn backward(self, _: Ops<Self::State, 2>, _: &mut Gradients, _: &mut Checkpointer) {
+        panic!("second-order gradients of the gemm convolution kernels are not implemented");
+    }
+}
+
+/// Layers whose narrower side has at most this many channels (the VAE's image-facing first and
+/// last layers) take the gemm kernels in [`conv2d`] and [`conv_transpose2d`]: measured here
+/// (`cargo bench --bench conv`, 512 frames, 2-core Xeon) they are 1.8x faster than burn's
+/// fallback there, and level with it (0.9-1.1x) or slower on the other layers, where burn's
+/// path stays.
+pub const GEMM_MAX_NARROW_CHANNELS: usize = 3;
+
+/// `conv.forward(x)`; narrow layers (see [`GEMM_MAX_NARROW_CHANNELS`]) with the gemm backward.
+///
+/// # Shapes
+/// - `x`: `[batch, channels_in, height, width]`
+/// - output: `[batch, channels_out, out_height, out_width]`, as [`Conv2d::forward`]
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [c_out, c_in, _, _] = conv.weight.dims();
+    if c_in.min(c_out) > GEMM_MAX_NARROW_CHANNELS {
+        return conv.forward(x);
+    }
+    conv2d_gemm(conv, x)
+}
+
+/// `conv.forward(x)` with the gemm backward wherever the module, device and dtype allow.
+///
+/// # Shapes
+/// - `x`: `[batch, channels_in, height, width]`
+/// - output: `[batch, channels_out, out_height, out_width]`, as [`Conv2d::forward`]
+pub fn conv2d_gemm(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let Some(padding) = supported_conv(conv, &x) else {
+        return conv.forward(x);
+    };
+    let y = Tensor::<4>::from_dispatch(<Dispatch as GemmConv>::gemm_conv2d(
+        x.into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        conv.stride[0],
+        padding,
+    ));
+    match &conv.bias {
+        Some(bias) => y + bias.val().reshape([1, bias.dims()[0], 1, 1]),
+        None => y,
+    }
+}
+
+/// `deconv.forward(x)`; narrow layers (see [`GEMM_MAX_NARROW_CHANNELS`]) by the gemm kernels.
+///
+/// # Shapes
+/// - `x`: `[batch, channels_in, height, width]`
+/// - output: `[batch, channels_out, out_height, out_width]`, as [`ConvTranspose2d::forward`]
+pub fn conv_transpose2d(deconv: &ConvTranspose2d, x: Tensor<4>) -> Tensor<4> {
+    let [c_in, c_out, _, _] = deconv.weight.dims();
+    if c_in.min(c_out) > GEMM_MAX_NARROW_CHANNELS {
+        return deconv.forward(x);
+    }
+    conv_transpose2d_gemm(deconv, x)
+}
+
+/// `deconv.forward(x)` computed by the gemm kernels wherever the module, device and dtype
+/// allow.
+///
+/// # Shapes
+/// - `x`: `[batch, channels_in, height, width]`
+/// - output: `[batch, channels_out, out_height, out_width]`, as [`ConvTranspose2d::forward`]
+pub fn conv_transpose2d_gemm(deconv: &ConvTranspose2d, x: Tensor<4>) -> Tensor<4> {
+    let Some(padding) = supported_deconv(deconv, &x) else {
+        return deconv.forward(x);
+    };
+    let y = Tensor::<4>::from_dispatch(<Dispatch as GemmConv>::gemm_conv_transpose2d(
+        x.into_dispatch(),
+        deconv.weight.val().into_dispatch(),
+        deconv.stride[0],
+        padding,
+    ));
+    match &deconv.bias {
+        Some(bias) => y + bias.val().reshape([1, bias.dims()[0], 1, 1]),
+        None => y,
+    }
+}
+
+/// The kernels run on flex (with or without autodiff) in f32.
+fn on_flex_f32(x: &Tensor<4>) -> bool {
+    let device = x.device();
+    x.dtype() == DType::F32 && (device == Device::flex() || device == Device::flex().autodiff())
+}
+
+fn square_plain(
+    stride: [usize; 2],
+    kernel: [usize; 2],
+    dilation: [usize; 2],
+    groups: usize,
+) -> bool {
+    stride[0] == stride[1]
+        && stride[0] >= 1
+        && kernel[0] == kernel[1]
+        && dilation == [1, 1]
+        && groups == 1
+}
+
+fn supported_conv(conv: &Conv2d, x: &Tensor<4>) -> Option<usize> {
+    let padding = match conv.padding {
+        PaddingConfig2d::Explicit(top, left, bottom, right)
+            if top == left && top == bottom && top == right =>
+        {
+            top
+        }
+        PaddingConfig2d::Valid => 0,
+        _ => return None,
+    };
+    let [_, _, h, w] = x.dims();
+    let fits = h + 2 * padding >= conv.kernel_size[0] && w + 2 * padding >= conv.kernel_size[1];
+    (fits
+        && on_flex_f32(x)
+        && square_plain(conv.stride, conv.kernel_size, conv.dilation, conv.groups))
+    .then_some(padding)
+}
+
+fn supported_deconv(deconv: &ConvTranspose2d, x: &Tensor<4>) -> Option<usize> {
+    let [_, _, h, _] = x.dims();
+    let p = deconv.padding[0];
+    let square = square_plain(
+        deconv.stride,
+        deconv.kernel_size,
+        deconv.dilation,
+        deconv.groups,
+    );
+    let fits = h >= 1 && (h - 1) * deconv.stride[0] + deconv.kernel_size[0] > 2 * p;
+    (square && fits && deconv.padding[1] == p && deconv.padding_out == [0, 0] && on_flex_f32(x))
+        .then_some(p)
+}
+
+fn dims4(t: &FlexTensor) -> [usize; 4] {
+    let s = t.shape();
+    assert_eq!(s.num_dims(), 4, "a convolution takes 4-d tensors");
+    [s[0], s[1], s[2], s[3]]
+}
+
+fn f32_data(t: &FlexTensor) -> FlexTensor {
+    assert_eq!(
+        t.dtype(),
+        DType::F32,
+        "the gemm convolution kernels are f32"
+    );
+    t.to_contiguous()
+}
+
+/// Output pixels per gemm: frames are grouped until a chunk has about this many, so small
+/// late layers (4 x 4 outputs) still make one large product.
+const CHUNK_PIXELS: usize = 1024;
+
+/// Partial weight gradients summed at the end (enough to keep both cores busy).
+const WEIGHT_GRAD_GROUPS: usize = 8;
+
+/// Shapes of one convolution as the kernels see it.
+#[derive(Clone, Copy)]
+struct Geometry {
+    c_in: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+}
+
+impl Geometry {
+    fn taps(&self) -> usize {
+        self.c_in * self.k * self.k
+    }
+    fn out_pixels(&self) -> usize {
+        self.ho * self.wo
+    }
+    fn frames_per_chunk(&self, batch: usize) -> usize {
+        (CHUNK_PIXELS / self.out_pixels()).clamp(1, batch.max(1))
+    }
+}
+
+/// `cols[tap, f * pixels + pixel]` for frames `x` (`[frames, c_in, h, w]`): the input value each
+/// kernel tap reads for each output pixel (0 in the padding).
+fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
+    let (hw, px) = (g.h * g.w, g.out_pixels());
+    let row_len = frames * px;
+    for c in 0..g.c_in {
+        for kh in 0..g.k {
+            for kw in 0..g.k {
+                let tap = (c * g.k + kh) * g.k + kw;
+                let row = &mut cols[tap * row_len..(tap + 1) * row_len];
+                for f in 0..frames {
+                    let plane = &x[(f * g.c_in + c) * hw..(f * g.c_in + c + 1) * hw];
+                    for oh in 0..g.ho {
+                        let dst = &mut row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
+                        let ih = (oh * g.s + kh) as isize - g.p as isize;
+                        if ih < 0 || ih >= g.h as isize {
+                            dst.fill(0.0);
+                            continue;
+                        }
+                        let src = &plane[ih as usize * g.w..(ih as usize + 1) * g.w];
+                        for (ow, d) in dst.iter_mut().enumerate() {
+                            let iw = (ow * g.s + kw) as isize - g.p as isize;
+                            *d = if iw >= 0 && iw < g.w as isize {
+                                src[iw as usize]
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds each tap of `cols` (laid out as [`im2col`] writes it) onto the input pixel it reads.
+fn col2im(g: &Geometry, cols: &[f32], frames: usize, dx: &mut [f32]) {
+    let (hw, px) = (g.h * g.w, g.out_pixels());
+    let row_len = frames * px;
+    for c in 0..g.c_in {
+        for kh in 0..g.k {
+            for kw in 0..g.k {
+                let tap = (c * g.k + kh) * g.k + kw;
+                let row = &cols[tap * row_len..(tap + 1) * row_len];
+                for f in 0..frames {
+                    let plane = &mut dx[(f * g.c_in + c) * hw..(f * g.c_in + c + 1) * hw];
+                    for oh in 0..g.ho {
+                        let ih = (oh * g.s + kh) as isize - g.p as isize;
+                        if ih < 0 || ih >= g.h as isize {
+                            continue;
+                        }
+                        let src = &row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
+                        let dst = &mut plane[ih as usize * g.w..(ih as usize + 1) * g.w];
+                        for (ow, v) in src.iter().enumerate() {
+                            let iw = (ow * g.s + kw) as isize - g.p as isize;
+                            if iw >= 0 && iw < g.w as isize {
+                                dst[iw as usize] += v;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `[frames, c_out, pixels]` to `[c_out, frames * pixels]`, so a chunk of frames is one matrix.
+fn gather_channels(dy: &[f32], frames: usize, c_out: usize, px: usize, out: &mut [f32]) {
+    for f in 0..frames {
+        for c in 0..c_out {
+            let src = &dy[(f * c_out + c) * px..(f * c_out + c + 1) * px];
+            out[c * frames * px + f * px..c * frames * px + (f + 1) * px].copy_from_slice(src);
+        }
+    }
+}
+
+/// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]`, all row-major with the given row lengths.
+#[allow(clippy::too_many_arguments)]
+fn gemm_rm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    assert!(dst.len() >= m * n);
+    // SAFETY: every index the product reads or writes is inside the slices: `lhs` holds
+    // (m - 1) lhs_rs + (k - 1) lhs_cs, `rhs` (k - 1) rhs_rs + (n - 1) rhs_cs, `dst` m x n
+    // row-major; callers size them so (checked below).
+    assert!(lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
+    assert!(rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+fn input_grad(
+    weight: &FlexTensor,
+    grad: &FlexTensor,
+    height: usize,
+    width: usize,
+    stride: usize,
+    padding: usize,
+) -> FlexTensor {
+    let [c_out, c_in, k, _] = dims4(weight);
+    let [b, gc, ho, wo] = dims4(grad);
+    assert_eq!(
+        gc, c_out,
+        "the output gradient has {gc} channels, the weight {c_out}"
+    );
+    let g = Geometry {
+        c_in,
+        h: height,
+        w: width,
+        ho,
+        wo,
+        k,
+        s: stride,
+        p: padding,
+    };
+    let (weight, grad) = (f32_data(weight), f32_data(grad));
+    let (wt, dy): (&[f32], &[f32]) = (weight.storage(), grad.storage());
+    let mut dx = vec![0f32; b * c_in * height * width];
+    let fpc = g.frames_per_chunk(b);
+    let (taps, px) = (g.taps(), g.out_pixels());
+    dx.par_chunks_mut(fpc * c_in * height * width)
+        .zip(dy.par_chunks(fpc * c_out * px))
+        .for_each_init(
+            || (vec![0f32; c_out * fpc * px], vec![0f32; taps * fpc * px]),
+            |(gathered, cols), (dx, dy)| {
+                let frames = dy.len() / (c_out * px);
+                let n = frames * px;
+                gather_channels(dy, frames, c_out, px, gathered);
+                // cols [taps, n] = Wᵀ [taps, c_out] · dY [c_out, n]
+                gemm_rm(taps, n, c_out, cols, false, wt, 1, taps, gathered, n, 1);
+                col2im(&g, &cols[..taps * n], frames, dx);
+            },
+        );
+    FlexTensor::from_data(TensorData::new(dx, [b, c_in, height, width]))
+}
+
+fn weight_grad(
+    x: &FlexTensor,
+    grad: &FlexTensor,
+    k: usize,
+    stride: usize,
+    padding: usize,
+) -> FlexTensor {
+    let [b, c_in, h, w] = dims4(x);
+    let [gb, c_out, ho, wo] = dims4(grad);
+    assert_eq!(gb, b, "input and output gradient hold different batches");
+    let g = Geometry {
+        c_in,
+        h,
+        w,
+        ho,
+        wo,
+        k,
+        s: stride,
+        p: padding,
+    };
+    let (x, grad) = (f32_data(x), f32_data(grad));
+    let (xs, dy): (&[f32], &[f32]) = (x.storage(), grad.storage());
+    let fpc = g.frames_per_chunk(b);
+    let (taps, px) = (g.taps(), g.out_pixels());
+    // A fixed split into groups of consecutive chunks, summed in order: the result does not
+    // depend on the thread count or on work stealing (bit-exact resumes rely on that).
+    let chunks = b.div_ceil(fpc);
+    let per_group = chunks.div_ceil(WEIGHT_GRAD_GROUPS).max(1);
+    let (x_chunk, dy_chunk) = (fpc * c_in * h * w, fpc * c_out * px);
+    let partial: Vec<Vec<f32>> = (0..chunks.div_ceil(per_group))
+        .into_par_iter()
+        .map(|group| {
+            let mut acc = vec![0f32; c_out * taps];
+            let mut gathered = vec![0f32; c_out * fpc * px];
+            let mut cols = vec![0f32; taps * fpc * px];
+            for chunk in group * per_group..((group + 1) * per_group).min(chunks) {
+                let x = &xs[chunk * x_chunk..((chunk + 1) * x_chunk).min(xs.len())];
+                let dy = &dy[chunk * dy_chunk..((chunk + 1) * dy_chunk).min(dy.len())];
+                let frames = dy.len() / (c_out * px);
+                let n = frames * px;
+                gather_channels(dy, frames, c_out, px, &mut gathered);
+                im2col(&g, x, frames, &mut cols);
+                // dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps]
+                gemm_rm(c_out, taps, n, &mut acc, true, &gathered, n, 1, &cols, 1, n);
+            }
+            acc
+        })
+        .collect();
+    let mut dw = vec![0f32; c_out * taps];
+    for p in partial {
+        dw.iter_mut().zip(p).for_each(|(x, y)| *x += y);
+    }
+    FlexTensor::from_data(TensorData::new(dw, [c_out, c_in, k, k]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::conv::{Conv2dConfig, ConvTranspose2dConfig};
+    use burn::tensor::Distribution;
+
+    fn rel_err<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
+        let scale = b.clone().abs().max().into_scalar::<f32>().max(1e-6);
+        (a - b).abs().max().into_scalar::<f32>() / scale
+    }
+
+    struct Case {
+        batch: usize,
+        c_in: usize,
+        c_out: usize,
+        side: [usize; 2],
+        k: usize,
+        s: usize,
+        p: usize,
+        bias: bool,
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    const fn case(
+        batch: usize,
+        c_in: usize,
+        c_out: usize,
+        side: [usize; 2],
+        k: usize,
+        s: usize,
+        p: usize,
+        bias: bool,
+    ) -> Case {
+        Case {
+            batch,
+            c_in,
+            c_out,
+            side,
+            k,
+            s,
+            p,
+            bias,
+        }
+    }
+
+    /// The VAE's shape (k 4, s 2, p 1), odd and even sides, batch 1 and a batch that spans
+    /// several chunks, and other kernels and strides.
+    const CASES: [Case; 7] = [
+        case(1, 3, 8, [16, 16], 4, 2, 1, false),
+        case(9, 8, 16, [8, 8], 4, 2, 1, true),
+        case(70, 4, 8, [4, 4], 4, 2, 1, false),
+        case(2, 3, 5, [7, 9], 4, 2, 1, true),
+        case(3, 2, 4, [11, 10], 6, 3, 2, false),
+        case(2, 4, 3, [5, 6], 3, 2, 0, true),
+        case(1, 2, 3, [6, 5], 3, 1, 1, true),
+    ];
+
+    fn random_input(c: &Case, device: &Device) -> Tensor<4> {
+        Tensor::<4>::random(
+            [c.batch, c.c_in, c.side[0], c.side[1]],
+            Distribution::Normal(0.0, 1.0),
+            device,
+        )
+        .require_grad()
+    }
+
+    /// Our output and burn's agree, and so do the gradients of a random projection of them
+    /// with respect to the input, the weight and the bias.
+    fn assert_same(
+        x: &Tensor<4>,
+        ours: Tensor<4>,
+        theirs: Tensor<4>,
+        weight: &burn::module::Param<Tensor<4>>,
+        bias: Option<&burn::module::Param<Tensor<1>>>,
+        what: &str,
+    ) {
+        assert_eq!(ours.dims(), theirs.dims(), "{what}");
+        assert!(
+            rel_err(ours.clone(), theirs.clone()) < 1e-5,
+            "{what}: outputs differ"
+        );
+        // A fixed random cotangent, so every output element's gradient path counts.
+        let cot = Tensor::<4>::random(
+            theirs.dims(),
+            Distribution::Normal(0.0, 1.0),
+            &theirs.device(),
+        );
+        let go = (ours * cot.clone()).sum().backward();
+        let gt = (theirs * cot).sum().backward();
+        let e = rel_err(x.grad(&go).unwrap(), x.grad(&gt).unwrap());
+        assert!(e < 1e-4, "{what}: input gradient differs by {e}");
+        let e = rel_err(weight.grad(&go).unwrap(), weight.grad(&gt).unwrap());
+        assert!(e < 1e-4, "{what}: weight gradient differs by {e}");
+        if let Some(bias) = bias {
+            let e = rel_err(bias.grad(&go).unwrap(), bias.grad(&gt).unwrap());
+            assert!(e < 1e-4, "{what}: bias gradient differs by {e}");
+        }
+    }
+
+    #[test]
+    fn conv_forward_and_every_gradient_match_burn() {
+        let device = Device::flex().autodiff();
+        for (i, c) in CASES.iter().enumerate() {
+            let conv = Conv2dConfig::new([c.c_in, c.c_out], [c.k, c.k])
+                .with_stride([c.s, c.s])
+                .with_padding(PaddingConfig2d::Explicit(c.p, c.p, c.p, c.p))
+                .with_bias(c.bias)
+                .init(&device);
+            let x = random_input(c, &device);
+            assert!(
+                supported_conv(&conv, &x).is_some(),
+                "case {i} must take the gemm path"
+            );
+            let (ours, theirs) = (conv2d_gemm(&conv, x.clone()), conv.forward(x.clone()));
+            assert_same(
+                &x,
+                ours,
+                theirs,
+                &conv.weight,
+                conv.bias.as_ref(),
+                &format!("conv case {i}"),
+            );
+        }
+    }
+
+    #[test]
+    fn conv_transpose_forward_and_every_gradient_match_burn() {
+        let device = Device::flex().autodiff();
+        for (i, c) in CASES.iter().enumerate() {
+            let deconv = ConvTranspose2dConfig::new([c.c_in, c.c_out], [c.k, c.k])
+                .with_stride([c.s, c.s])
+                .with_padding([c.p, c.p])
+                .with_bias(c.bias)
+                .init(&device);
+            let x = random_input(c, &device);
+            assert!(
+                supported_deconv(&deconv, &x).is_some(),
+                "case {i} must take the gemm path"
+            );
+            let (ours, theirs) = (
+                conv_transpose2d_gemm(&deconv, x.clone()),
+                deconv.forward(x.clone()),
+            );
+            let what = format!("transposed conv case {i}");
+            assert_same(
+                &x,
+                ours,
+                theirs,
+                &deconv.weight,
+                deconv.bias.as_ref(),
+                &what,
+            );
+        }
+    }
+
+    #[test]
+    fn without_autodiff_the_forward_passes_match_burn() {
+        let device = Device::flex();
+        let conv = Conv2dConfig::new([3, 4], [4, 4])
+            .with_stride([2, 2])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device);
+        let deconv = ConvTranspose2dConfig::new([4, 3], [4, 4])
+            .with_stride([2, 2])
+            .with_padding([1, 1])
+            .init(&device);
+        let x = Tensor::<4>::random([2, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
+        let y = conv2d_gemm(&conv, x.clone());
+        assert!(rel_err(y.clone(), conv.forward(x)) < 1e-5);
+        assert!(rel_err(conv_transpose2d_gemm(&deconv, y.clone()), deconv.forward(y)) < 1e-5);
+    }
+
+    #[test]
+    fn shapes_outside_the_kernels_fall_back_to_burn() {
+        let device = Device::flex();
+        let dilated = Conv2dConfig::new([2, 3], [3, 3])
+            .with_dilation([2, 2])
+            .init(&device);
+        let x = Tensor::<4>::random([1, 2, 9, 9], Distribution::Normal(0.0, 1.0), &device);
+        assert!(supported_conv(&dilated, &x).is_none());
+        assert!(rel_err(conv2d(&dilated, x.clone()), dilated.forward(x)) < 1e-6);
+        let padded_out = ConvTranspose2dConfig::new([2, 3], [3, 3])
+            .with_stride([2, 2])
+            .with_padding_out([1, 1])
+            .init(&device);
+        let x = Tensor::<4>::random([1, 2, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+        assert!(supported_deconv(&padded_out, &x).is_none());
+    }
+}
