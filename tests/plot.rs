@@ -5,46 +5,10 @@ mod common;
 use common::{Run, octorm};
 use std::path::Path;
 
-/// A model small enough that 300 steps train in seconds (as in `train_commands.rs`).
+/// 300 steps of the tiny model, one checkpoint at the end, a train line every 5 train steps.
 const TINY: &[&str] = &[
     "--set",
-    "train.warmup_steps=100",
-    "--set",
-    "train.batch_size=4",
-    "--set",
-    "train.batch_length=8",
-    "--set",
-    "train.imagine_batch_size=8",
-    "--set",
-    "train.imagine_context=2",
-    "--set",
-    "train.imagine_horizon=4",
-    "--set",
-    "train.env_context=4",
-    "--set",
     "train.checkpoint_every=300",
-    "--set",
-    "train.train_ratio=0.25",
-    "--set",
-    "train.replay_capacity=1000",
-    "--set",
-    "world_model.d_model=32",
-    "--set",
-    "world_model.ffn_hidden=64",
-    "--set",
-    "world_model.num_heads=2",
-    "--set",
-    "world_model.object_hidden=32",
-    "--set",
-    "world_model.object_embed=16",
-    "--set",
-    "world_model.visual_channels=4",
-    "--set",
-    "world_model.max_seq_len=16",
-    "--set",
-    "agent.hidden=32",
-    "--set",
-    "agent.layers=1",
     "--set",
     "logging.log_every=5",
     "--set",
@@ -103,6 +67,7 @@ fn train_then_plot_and_eval_histogram() {
         "--run-dir",
         rd,
     ];
+    args.extend_from_slice(common::TINY_TOY);
     args.extend_from_slice(TINY);
     ok(&octorm(&args));
 

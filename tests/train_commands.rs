@@ -6,45 +6,10 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The tiny model, checkpointing every 150 steps and logging every 10 train steps.
 const TINY: &[&str] = &[
     "--set",
-    "train.warmup_steps=100",
-    "--set",
-    "train.batch_size=4",
-    "--set",
-    "train.batch_length=8",
-    "--set",
-    "train.imagine_batch_size=8",
-    "--set",
-    "train.imagine_context=2",
-    "--set",
-    "train.imagine_horizon=4",
-    "--set",
-    "train.env_context=4",
-    "--set",
     "train.checkpoint_every=150",
-    "--set",
-    "train.train_ratio=0.25",
-    "--set",
-    "train.replay_capacity=1000",
-    "--set",
-    "world_model.d_model=32",
-    "--set",
-    "world_model.ffn_hidden=64",
-    "--set",
-    "world_model.num_heads=2",
-    "--set",
-    "world_model.object_hidden=32",
-    "--set",
-    "world_model.object_embed=16",
-    "--set",
-    "world_model.visual_channels=4",
-    "--set",
-    "world_model.max_seq_len=16",
-    "--set",
-    "agent.hidden=32",
-    "--set",
-    "agent.layers=1",
     "--set",
     "logging.log_every=10",
 ];
@@ -61,6 +26,7 @@ fn train_args<'a>(run_dir: &'a str, steps: &'a str) -> Vec<&'a str> {
         "--set",
         steps,
     ];
+    a.extend_from_slice(common::TINY_TOY);
     a.extend_from_slice(TINY);
     a
 }
@@ -264,6 +230,7 @@ fn assert_resume_is_exact(config: &str, total: u64, extra: &[&str]) -> String {
             "--set",
             steps,
         ];
+        a.extend_from_slice(common::TINY_TOY);
         a.extend_from_slice(TINY);
         // Every train step logged, so each one's losses are compared.
         a.extend(["--set", &every, "--set", "logging.log_every=1"]);

@@ -45,3 +45,44 @@ pub fn line_value<'a>(text: &'a str, prefix: &str) -> Option<&'a str> {
 /// share (X11 only).
 #[cfg(unix)]
 pub mod hk_game;
+
+/// `--set` overrides that make the toy game's model small enough for a few hundred steps to
+/// train in seconds (each test adds its run length, checkpoint interval and log interval).
+pub const TINY_TOY: &[&str] = &[
+    "--set",
+    "train.warmup_steps=100",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.batch_length=8",
+    "--set",
+    "train.imagine_batch_size=8",
+    "--set",
+    "train.imagine_context=2",
+    "--set",
+    "train.imagine_horizon=4",
+    "--set",
+    "train.env_context=4",
+    "--set",
+    "train.train_ratio=0.25",
+    "--set",
+    "train.replay_capacity=1000",
+    "--set",
+    "world_model.d_model=32",
+    "--set",
+    "world_model.ffn_hidden=64",
+    "--set",
+    "world_model.num_heads=2",
+    "--set",
+    "world_model.object_hidden=32",
+    "--set",
+    "world_model.object_embed=16",
+    "--set",
+    "world_model.visual_channels=4",
+    "--set",
+    "world_model.max_seq_len=16",
+    "--set",
+    "agent.hidden=32",
+    "--set",
+    "agent.layers=1",
+];
