@@ -1119,3 +1119,74 @@ fn every_boss_config_matches_the_papers_table() {
     }
     assert!(seen >= 6);
 }
+
+/// Making a boss's annotation set: `octorm annotate` with a Hollow Knight config collects its
+/// frames through the bridge (random keys, fights reset by the bridge), proposes masks and
+/// writes the set for a person to check and correct.
+#[test]
+fn annotate_records_a_boss_annotation_set_through_the_bridge() {
+    let (addr, server) = bridge(move |l| {
+        let mut s = accept_bridge(&l, &game(FrameEncoding::Rgb8));
+        let (mut i, mut in_fight, mut resets) = (0u64, 0u32, 0u32);
+        loop {
+            let events = match protocol::read_skipping_heartbeats(&mut s) {
+                Ok(Message::Reset(_)) => {
+                    resets += 1;
+                    in_fight = 0;
+                    vec![]
+                }
+                Ok(Message::Step(_)) => {
+                    in_fight += 1;
+                    let mut e = vec![hit("Mawlek Body", 100, -32)];
+                    if in_fight == 15 {
+                        e.push(scene("GG_Workshop"));
+                    }
+                    e
+                }
+                Ok(Message::Bye(_)) | Err(_) => return resets,
+                Ok(m) => panic!("unexpected {m:?}"),
+            };
+            send(&mut s, &observation(i, FrameEncoding::Rgb8, events, 9));
+            i += 1;
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("hk.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[env]\nkind = \"hollow_knight\"\naddress = \"{addr}\"\ntoken = \"{TOKEN}\"\n\n[objects]\nnames = [\"knight\", \"boss\"]\n"
+        ),
+    )
+    .unwrap();
+    let out_dir = dir.path().join("annotations/mawlek");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_octorm"))
+        .args([
+            "annotate",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out_dir.to_str().unwrap(),
+            "--frames",
+            "12",
+            "--episodes",
+            "3",
+            "--stride",
+            "3",
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    let frames = std::fs::read_dir(out_dir.join("frames")).unwrap().count();
+    let masks = std::fs::read_dir(out_dir.join("masks")).unwrap().count();
+    assert_eq!((frames, masks), (12, 12), "{stdout}");
+    let objects = std::fs::read_to_string(out_dir.join("objects.toml")).unwrap();
+    assert!(
+        objects.contains("knight") && objects.contains("boss"),
+        "{objects}"
+    );
+    // The frames came from more than one fight: the bridge was asked to reset between them.
+    assert!(server.join().unwrap() >= 2);
+}

@@ -191,7 +191,8 @@ pub fn annotation_overlay(frame: &Frame, mask: &Mask, names: &[String]) -> Frame
                 draw_text(&mut right, x, y, name, c, 2);
             }
             None => {
-                let y = right.height - 15 * (names.len() - k);
+                // Listed up from the bottom; a frame too small for the list clips it at the top.
+                let y = right.height.saturating_sub(15 * (names.len() - k));
                 draw_text(&mut right, 2, y, &format!("{name}: absent"), c, 2);
             }
         }
