@@ -632,6 +632,9 @@ pub fn train(
     ));
 
     let mut rng = meta.rng.clone();
+    // The step of the newest checkpoint on disk, so the end of the run does not write the same
+    // step again: replacing a checkpoint has a moment where its directory is gone.
+    let mut saved_at = resumed_from.as_ref().map(|_| meta.env_steps);
     let mut last_ckpt: Option<PathBuf> = resumed_from;
     let mut actor = Actor::new(t.env_context, t.acting_context);
     let mut ep = open_episode(
@@ -833,7 +836,10 @@ pub fn train(
                 &mut chunks,
                 &session,
             ) {
-                Ok(p) => last_ckpt = Some(p),
+                Ok(p) => {
+                    last_ckpt = Some(p);
+                    saved_at = Some(meta.env_steps);
+                }
                 // Training is in memory and the previous checkpoint intact: a full disk is no
                 // reason to lose the steps since, so go on and try again at the next interval
                 // (the final checkpoint's failure does stop the run).
@@ -892,16 +898,20 @@ pub fn train(
     meta.rng = rng.clone();
     meta.normalizer = agent.normalizer.clone();
     let session = capture(env.as_ref(), &perception, &ep, &actor);
-    let final_ckpt = save_checkpoint(
-        &rd,
-        &meta,
-        &wm,
-        &wm_optim,
-        &agent,
-        &replay,
-        &mut chunks,
-        &session,
-    )
+    let final_ckpt = match (&last_ckpt, saved_at) {
+        // Nothing has changed since the checkpoint of this very step.
+        (Some(p), Some(at)) if at == meta.env_steps => Ok(p.clone()),
+        _ => save_checkpoint(
+            &rd,
+            &meta,
+            &wm,
+            &wm_optim,
+            &agent,
+            &replay,
+            &mut chunks,
+            &session,
+        ),
+    }
     .with_context(|| {
         format!(
             "the final checkpoint at step {} could not be written; {}",
