@@ -364,10 +364,7 @@ pub fn conv2d_gemm(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         conv.stride[0],
         padding,
     ));
-    match &conv.bias {
-        Some(bias) => y + bias.val().reshape([1, bias.dims()[0], 1, 1]),
-        None => y,
-    }
+    with_bias(y, conv.bias.as_ref())
 }
 
 /// `deconv.forward(x)`; narrow layers (see [`GEMM_MAX_NARROW_CHANNELS`]) by the gemm kernels.
@@ -399,8 +396,13 @@ pub fn conv_transpose2d_gemm(deconv: &ConvTranspose2d, x: Tensor<4>) -> Tensor<4
         deconv.stride[0],
         padding,
     ));
-    match &deconv.bias {
-        Some(bias) => y + bias.val().reshape([1, bias.dims()[0], 1, 1]),
+    with_bias(y, deconv.bias.as_ref())
+}
+
+/// `y` plus a per-channel bias, where the layer has one (autodiff takes its gradient).
+fn with_bias(y: Tensor<4>, bias: Option<&burn::module::Param<Tensor<1>>>) -> Tensor<4> {
+    match bias {
+        Some(b) => y + b.val().reshape([1, b.dims()[0], 1, 1]),
         None => y,
     }
 }

@@ -14,7 +14,7 @@ use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::checkpoint::{self, Meta};
+use super::checkpoint::Meta;
 use super::{Actor, settings, single_observation, train_step};
 use crate::agent::Agent;
 use crate::config::{Config, Modules};
@@ -178,23 +178,13 @@ pub fn run_case(
     let steps = (t.batch_length * 4).max(1000);
     let replay = random_replay(c, case.obj_dim, case.actions, steps);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let mut meta = Meta {
-        format: checkpoint::FORMAT.into(),
-        version: checkpoint::VERSION,
-        env_steps: 0,
-        train_steps: 0,
-        imaginations: 0,
-        actor_critic_steps: 0,
-        episodes: 0,
-        config: String::new(),
-        world_model: wm_cfg.clone(),
-        agent: agent_cfg,
-        normalizer: agent.normalizer.clone(),
-        rng: rng.clone(),
-        train_debt: 0.0,
-        files: Default::default(),
-        self_sha256: String::new(),
-    };
+    let mut meta = Meta::fresh(
+        String::new(),
+        wm_cfg.clone(),
+        agent_cfg,
+        agent.normalizer.clone(),
+        rng.clone(),
+    );
     let n = t.imagine_every.max(1);
     let (mut wm_ms, mut imagine_ms, mut ac_ms, mut cycle_ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());

@@ -74,6 +74,35 @@ pub struct Meta {
     pub self_sha256: String,
 }
 
+impl Meta {
+    /// The record of a run that has not stepped yet.
+    pub fn fresh(
+        config: String,
+        world_model: WorldModelConfig,
+        agent: AgentConfig,
+        normalizer: ReturnNormalizer,
+        rng: ChaCha8Rng,
+    ) -> Self {
+        Self {
+            format: FORMAT.into(),
+            version: VERSION,
+            env_steps: 0,
+            train_steps: 0,
+            imaginations: 0,
+            actor_critic_steps: 0,
+            episodes: 0,
+            config,
+            world_model,
+            agent,
+            normalizer,
+            rng,
+            train_debt: 0.0,
+            files: Default::default(),
+            self_sha256: String::new(),
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     #[error(

@@ -593,23 +593,13 @@ pub fn train(
         agent = Agent::new(agent_cfg.clone(), &device);
         replay = ReplayBuffer::new(replay_cfg.clone());
         chunks = ChunkStore::new(run_path.join("replay"), None);
-        meta = Meta {
-            format: checkpoint::FORMAT.into(),
-            version: checkpoint::VERSION,
-            env_steps: 0,
-            train_steps: 0,
-            imaginations: 0,
-            actor_critic_steps: 0,
-            episodes: 0,
-            config: resolved_toml.to_string(),
-            world_model: wm_cfg.clone(),
-            agent: agent_cfg.clone(),
-            normalizer: agent.normalizer.clone(),
-            rng: ChaCha8Rng::seed_from_u64(t.seed),
-            train_debt: 0.0,
-            files: Default::default(),
-            self_sha256: String::new(),
-        };
+        meta = Meta::fresh(
+            resolved_toml.to_string(),
+            wm_cfg.clone(),
+            agent_cfg.clone(),
+            agent.normalizer.clone(),
+            ChaCha8Rng::seed_from_u64(t.seed),
+        );
     }
     let mut rd = if opts.resume.is_some() {
         RunDir::open(&run_path)?
