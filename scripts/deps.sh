@@ -2,8 +2,9 @@
 # Installs what building octorm needs beyond Rust: cmake and a C++ compiler for ALE's core,
 # zlib for ALE's ROM loading; for the `bridge` feature (`octorm hk-bridge`) on Linux, the
 # headers xcap builds against (libxcb with randr, PipeWire, libgbm, Wayland; libclang for
-# bindgen), pkg-config, and Xvfb for its end-to-end tests. Idempotent; installs nothing that
-# is already there.
+# bindgen), pkg-config, and Xvfb for its end-to-end tests; for the `wgpu` feature's tests, the
+# Vulkan loader and Mesa's lavapipe (a Vulkan driver on the CPU), with vulkaninfo. Idempotent;
+# installs nothing that is already there.
 set -euo pipefail
 
 missing=()
@@ -19,6 +20,11 @@ for pc in xcb:libxcb1-dev xcb-randr:libxcb-randr0-dev libpipewire-0.3:libpipewir
   if ! pkg-config --exists "${pc%%:*}" 2>/dev/null; then missing+=("${pc#*:}"); fi
 done
 ls /usr/lib/llvm-*/lib/libclang.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1 || missing+=(libclang-dev)
+# The wgpu feature's tests (tests/wgpu.rs) run on lavapipe: wgpu loads libvulkan.so.1 at run
+# time, and the loader finds lavapipe through its ICD manifest.
+ls /usr/lib/*/libvulkan.so.1 /usr/lib/libvulkan.so.1 >/dev/null 2>&1 || missing+=(libvulkan1)
+ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1 || missing+=(mesa-vulkan-drivers)
+command -v vulkaninfo >/dev/null 2>&1 || missing+=(vulkan-tools)
 
 if ((${#missing[@]})); then
   echo "scripts/deps.sh: installing ${missing[*]}" >&2
