@@ -22,8 +22,9 @@ done
 ls /usr/lib/llvm-*/lib/libclang.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1 || missing+=(libclang-dev)
 # The wgpu feature's tests (tests/wgpu.rs) run on lavapipe: wgpu loads libvulkan.so.1 at run
 # time, and the loader finds lavapipe through its ICD manifest.
-ls /usr/lib/*/libvulkan.so.1 /usr/lib/libvulkan.so.1 >/dev/null 2>&1 || missing+=(libvulkan1)
-ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1 || missing+=(mesa-vulkan-drivers)
+compgen -G '/usr/lib/*/libvulkan.so.1' >/dev/null || compgen -G /usr/lib/libvulkan.so.1 >/dev/null ||
+  missing+=(libvulkan1)
+compgen -G '/usr/share/vulkan/icd.d/lvp_icd.*.json' >/dev/null || missing+=(mesa-vulkan-drivers)
 command -v vulkaninfo >/dev/null 2>&1 || missing+=(vulkan-tools)
 
 if ((${#missing[@]})); then
