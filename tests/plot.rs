@@ -39,13 +39,15 @@ fn png_size_and_ink(path: &Path) -> ((u32, u32), usize) {
     (img.dimensions(), ink)
 }
 
-/// Losses `octorm plot` draws a panel for: every `*_loss` with a value other than 0.
+/// Losses `octorm plot` draws a panel for: every `*_loss` and diagnostic with a value other
+/// than 0.
 fn loss_panels(metrics: &Path) -> usize {
     let mut names = std::collections::BTreeSet::new();
     for line in std::fs::read_to_string(metrics).unwrap().lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         for (k, x) in v.as_object().unwrap() {
-            if k.ends_with("_loss") && x.as_f64().is_some_and(|x| x != 0.0) {
+            let drawn = k.ends_with("_loss") || octorm::plot::DIAGNOSTICS.contains(&k.as_str());
+            if drawn && x.as_f64().is_some_and(|x| x != 0.0) {
                 names.insert(k.clone());
             }
         }

@@ -100,9 +100,19 @@ pub fn read_metrics(path: &Path) -> Result<Metrics, MetricsError> {
     parse(path, &text)
 }
 
+/// Values of `train` lines that get a panel beside the losses: what README's "when a policy does
+/// not learn" says to look at first, the reward head's read on reward events and the policy's
+/// entropy.
+pub const DIAGNOSTICS: [&str; 3] = [
+    "world_model/reward_event_error",
+    "world_model/reward_event_sign_accuracy",
+    "actor/entropy",
+];
+
 /// Parses the lines `{"step": .., "kind": .., <values>}` that `RunDir::metrics` writes.
 ///
-/// Kept: `episode/return` of `episode` lines, and every finite `*_loss` of `train` lines
+/// Kept: `episode/return` of `episode` lines, and every finite `*_loss` and [`DIAGNOSTICS`]
+/// value of `train` lines
 /// (null, which stands for NaN, is skipped). Lines of other kinds are ignored, so a later
 /// octorm's new kinds still plot. A last line without its newline is a run writing it now and
 /// is ignored; any other line that is not ours makes the whole file foreign.
@@ -153,7 +163,7 @@ pub fn parse(path: &Path, text: &str) -> Result<Metrics, MetricsError> {
             },
             "train" => {
                 for (name, v) in &obj {
-                    if !name.ends_with("_loss") {
+                    if !name.ends_with("_loss") && !DIAGNOSTICS.contains(&name.as_str()) {
                         continue;
                     }
                     if let Some(v) = v.as_f64().filter(|v| v.is_finite()) {
@@ -318,7 +328,8 @@ impl Curve {
     }
 }
 
-/// The losses to draw, one panel each: every `*_loss` some run logged, world model first. A
+/// The losses to draw, one panel each: every `*_loss` and [`DIAGNOSTICS`] value some run
+/// logged, world model first. A
 /// loss that is zero throughout belongs to a module the run does not have (the object losses
 /// of a visual-only model), and gets no panel.
 pub fn loss_names(series: &[Series]) -> Vec<String> {
@@ -456,8 +467,9 @@ mod tests {
         ))
         .unwrap();
         assert_eq!(m.returns, vec![(10, -3.0), (20, 1.0)]);
-        assert_eq!(m.losses.len(), 2);
+        assert_eq!(m.losses.len(), 3);
         assert_eq!(m.losses["world_model/total_loss"], vec![(12, 2.5)]);
+        assert_eq!(m.losses["actor/entropy"], vec![(12, 0.9)]);
         assert_eq!(m.losses["actor/policy_loss"], vec![(12, -0.1)]);
     }
 
