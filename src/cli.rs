@@ -148,7 +148,7 @@ pub struct TrainArgs {
     /// Override a config value, e.g. `--set train.total_steps=5000` (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     pub overrides: Vec<String>,
-    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
     /// Run directory (default: `<logging.run_root>/<config name>-<timestamp>`).
@@ -183,7 +183,7 @@ pub struct EvalArgs {
     /// Write the first episode as an animated GIF, with object boxes.
     #[arg(long, value_name = "FILE")]
     pub video: Option<PathBuf>,
-    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
 }
@@ -212,7 +212,7 @@ pub struct TrainStepBenchArgs {
     /// Untimed cycles first.
     #[arg(long, default_value_t = 1)]
     pub warmup: usize,
-    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
 }
@@ -247,7 +247,7 @@ pub struct WorldModelBenchArgs {
     /// Which parts: all, train or imagine.
     #[arg(long, default_value = "all", value_parser = ["all", "train", "imagine"])]
     pub parts: String,
-    /// Device: auto, flex, cuda, cuda:N or wgpu.
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
 }
@@ -328,7 +328,7 @@ pub struct HkBridgeArgs {
 
 #[derive(Debug, Args)]
 pub struct DevicesArgs {
-    /// Device to check: auto, flex, cuda, cuda:N or wgpu.
+    /// Device to check: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu.
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
 }

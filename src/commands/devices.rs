@@ -1,4 +1,5 @@
-//! `octorm devices`: which backends this binary has, and a quick check that one computes.
+//! `octorm devices`: which backends this binary has, which device (and wgpu adapter) a
+//! `--device` value opens, and a quick check that it computes.
 
 use crate::cli::DevicesArgs;
 use crate::device::compiled_backends;
@@ -9,11 +10,18 @@ use std::time::Instant;
 
 pub fn run(args: DevicesArgs) -> anyhow::Result<ExitCode> {
     println!("built-in backends: {}", compiled_backends().join(", "));
-    let choice = args.device.concrete();
-    let device = args
+    let (device, adapter) = args
         .device
-        .open()
+        .open_with_adapter()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
+    let choice = args.device.concrete();
+    println!("device: {choice} (asked for {})", args.device);
+    if let Some(adapter) = &adapter {
+        println!("adapter: {adapter}");
+        if adapter.is_software() {
+            println!("note: a software rasterizer, not a GPU: expect it to be slower than flex");
+        }
+    }
     // One warm-up, then a timed 1024^3 matmul: enough to show the device really runs.
     let n = 1024;
     let a = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), &device);
