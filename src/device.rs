@@ -211,7 +211,7 @@ mod wgpu {
     use super::{AdapterInfo, DeviceError, WgpuAdapter};
     use burn::tensor::wgpu::{WgpuBackend, WgpuInitError};
     use burn::tensor::{Device, DeviceKind};
-    use std::sync::Mutex;
+    use std::sync::{Mutex, Once};
 
     type Opened = Result<(Device, AdapterInfo), DeviceError>;
 
@@ -248,9 +248,13 @@ mod wgpu {
             WgpuAdapter::Cpu => open_kind(DeviceKind::Cpu),
             WgpuAdapter::Any => gpu().or_else(|tried| {
                 let (device, info) = open_kind(DeviceKind::Cpu).map_err(|_| no_gpu(tried))?;
-                tracing::warn!(
-                    "wgpu found no GPU adapter and runs on the software adapter {info}: expect it to be far slower than --device flex"
-                );
+                // Once: a command asks for its device more than once (open, is_gpu, concrete).
+                static WARNED: Once = Once::new();
+                WARNED.call_once(|| {
+                    tracing::warn!(
+                        "wgpu found no GPU adapter and runs on the software adapter {info}: expect it to be far slower than --device flex"
+                    )
+                });
                 Ok((device, info))
             }),
         }
