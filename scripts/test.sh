@@ -9,4 +9,11 @@ cd "$(dirname "$0")/.."
 scripts/deps.sh
 ORT_DYLIB_PATH="$(scripts/onnxruntime.sh)"
 export ORT_DYLIB_PATH
+# Without XDG_RUNTIME_DIR (unset on this machine) Mesa's device-select Vulkan layer prints "XDG_RUNTIME_DIR
+# is invalid" at every wgpu start, in every test that opens a device with --device auto.
+if [ ! -d "${XDG_RUNTIME_DIR:-}" ]; then
+  XDG_RUNTIME_DIR="$(mktemp -d)"
+  export XDG_RUNTIME_DIR
+  trap 'rm -rf "$XDG_RUNTIME_DIR"' EXIT
+fi
 cargo test --locked --features bridge,wgpu "$@"

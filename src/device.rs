@@ -169,30 +169,29 @@ impl DeviceChoice {
 
     /// Opens the device and, for wgpu, says which adapter it runs on.
     pub fn open_with_adapter(self) -> Result<(Device, Option<AdapterInfo>), DeviceError> {
-        let missing = |name| DeviceError::NotCompiled(name, compiled_backends().join(", "));
         match self.concrete() {
             Self::Flex | Self::Auto => Ok((Device::flex(), None)),
             Self::Cuda(_n) => {
                 #[cfg(feature = "cuda")]
                 return Ok((Device::cuda(_n), None));
                 #[cfg(not(feature = "cuda"))]
-                Err(missing("cuda"))
+                Err(DeviceError::NotCompiled(
+                    "cuda",
+                    compiled_backends().join(", "),
+                ))
             }
-            Self::Wgpu(_adapter) => {
-                #[cfg(feature = "wgpu")]
-                return wgpu::open(_adapter).map(|(device, info)| (device, Some(info)));
-                #[cfg(not(feature = "wgpu"))]
-                Err(missing("wgpu"))
-            }
+            Self::Wgpu(adapter) => wgpu::open(adapter).map(|(device, info)| (device, Some(info))),
         }
     }
 }
 
-/// The adapter of a wgpu device this process has opened, if it has.
+/// The adapter a wgpu device runs on (opening it, if this process has not yet), or `None`
+/// where it cannot be opened.
 fn adapter_info(adapter: WgpuAdapter) -> Option<AdapterInfo> {
     wgpu::open(adapter).ok().map(|(_, info)| info)
 }
 
+/// Without the feature every wgpu device is an error naming it.
 #[cfg(not(feature = "wgpu"))]
 mod wgpu {
     use super::{AdapterInfo, DeviceError, WgpuAdapter, compiled_backends};
