@@ -13,6 +13,7 @@
 #   cargo build --release --locked --features wgpu
 #   mkdir -p gpu-check && cp target/release/octorm gpu-check/ && strip gpu-check/octorm
 #   cp -L /usr/lib/x86_64-linux-gnu/libvulkan.so.1 gpu-check/   # if the GPU machine lacks it
+#   gzip -9 gpu-check/octorm    # if it is over 60 MiB: this script unpacks gpu-check/octorm.gz
 # (or `scripts/gpu-check.sh --prepare`, which does exactly that), then carry the checkout with
 # gpu-check/ to the GPU machine and run `scripts/gpu-check.sh` from the checkout.
 #
@@ -23,7 +24,8 @@
 # is not, this script writes the manifest itself.
 #
 # Environment:
-#   OCTORM_BIN           the binary (default: gpu-check/octorm in the checkout)
+#   OCTORM_BIN           the binary (default: gpu-check/octorm in the checkout, else
+#                        gpu-check/octorm.gz unpacked into the results directory)
 #   GPU_CHECK_OUT        results directory (default: $OUT/gpu-check, else /tmp/octorm-gpu-check)
 #   GPU_CHECK_ALLOW_CPU  1: accept a software adapter (lavapipe) and shrink every case to a
 #                        tiny model and a few steps, to test this script without a GPU
@@ -39,6 +41,9 @@ if [ "${1:-}" = "--prepare" ]; then
   mkdir -p gpu-check
   cp target/release/octorm gpu-check/octorm
   strip gpu-check/octorm
+  rm -f gpu-check/octorm.gz
+  # What a GPU machine is lent carries at most 64 MiB; a binary over 60 MiB travels gzipped.
+  if [ "$(stat -c %s gpu-check/octorm)" -gt $((60 * 1024 * 1024)) ]; then gzip -9 gpu-check/octorm; fi
   lib="$(ldconfig -p 2>/dev/null | awk '/libvulkan\.so\.1 .*x86-64/ {print $NF; exit}')"
   if [ -n "$lib" ]; then cp -L "$lib" gpu-check/libvulkan.so.1; fi
   ls -l gpu-check
@@ -54,6 +59,11 @@ fail() {
   echo "gpu-check: FAILED: $*" >&2
   exit 1
 }
+if [ ! -e "$bin" ] && [ -z "${OCTORM_BIN:-}" ] && [ -e "$root/gpu-check/octorm.gz" ]; then
+  gzip -dc "$root/gpu-check/octorm.gz" >"$out/octorm" || fail "cannot unpack gpu-check/octorm.gz"
+  chmod +x "$out/octorm"
+  bin="$out/octorm"
+fi
 [ -x "$bin" ] || fail "no octorm binary at $bin; build it first (see the top of $0) or set OCTORM_BIN"
 bin_dir="$(cd "$(dirname "$bin")" && pwd)"
 bin="$bin_dir/$(basename "$bin")"
@@ -62,10 +72,14 @@ bin="$bin_dir/$(basename "$bin")"
 cd "$root"
 ldc() { { command -v ldconfig >/dev/null && ldconfig -p; } 2>/dev/null || /sbin/ldconfig -p 2>/dev/null; }
 
-# The Vulkan loader: next to the binary first (carried there), then the linker's search.
-if [ -e "$bin_dir/libvulkan.so.1" ]; then
-  export LD_LIBRARY_PATH="$bin_dir${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-fi
+# The Vulkan loader: carried beside the binary (or in gpu-check/) first, then the linker's
+# search.
+for d in "$bin_dir" "$root/gpu-check"; do
+  if [ -e "$d/libvulkan.so.1" ]; then
+    export LD_LIBRARY_PATH="$d${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+    break
+  fi
+done
 loader=""
 looked=()
 IFS=: read -ra ld_dirs <<<"${LD_LIBRARY_PATH:-}"
