@@ -19,7 +19,8 @@ for pc in xcb:libxcb1-dev xcb-randr:libxcb-randr0-dev libpipewire-0.3:libpipewir
   gbm:libgbm-dev wayland-client:libwayland-dev; do
   if ! pkg-config --exists "${pc%%:*}" 2>/dev/null; then missing+=("${pc#*:}"); fi
 done
-ls /usr/lib/llvm-*/lib/libclang.so* /usr/lib/*/libclang*.so* >/dev/null 2>&1 || missing+=(libclang-dev)
+compgen -G '/usr/lib/llvm-*/lib/libclang.so*' >/dev/null || compgen -G '/usr/lib/*/libclang*.so*' >/dev/null ||
+  missing+=(libclang-dev)
 # The wgpu feature's tests (tests/wgpu.rs) run on lavapipe: wgpu loads libvulkan.so.1 at run
 # time, and the loader finds lavapipe through its ICD manifest.
 compgen -G '/usr/lib/*/libvulkan.so.1' >/dev/null || compgen -G /usr/lib/libvulkan.so.1 >/dev/null ||
