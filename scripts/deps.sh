@@ -19,8 +19,9 @@ for pc in xcb:libxcb1-dev xcb-randr:libxcb-randr0-dev libpipewire-0.3:libpipewir
   gbm:libgbm-dev wayland-client:libwayland-dev; do
   if ! pkg-config --exists "${pc%%:*}" 2>/dev/null; then missing+=("${pc#*:}"); fi
 done
-compgen -G '/usr/lib/llvm-*/lib/libclang.so*' >/dev/null || compgen -G '/usr/lib/*/libclang*.so*' >/dev/null ||
-  missing+=(libclang-dev)
+# libclang itself, not libclang-cpp (which other packages bring and bindgen cannot use).
+compgen -G '/usr/lib/llvm-*/lib/libclang.so*' >/dev/null || compgen -G '/usr/lib/*/libclang-[0-9]*.so*' >/dev/null ||
+  compgen -G '/usr/lib/*/libclang.so*' >/dev/null || missing+=(libclang-dev)
 # The wgpu feature's tests (tests/wgpu.rs) run on lavapipe: wgpu loads libvulkan.so.1 at run
 # time, and the loader finds lavapipe through its ICD manifest.
 compgen -G '/usr/lib/*/libvulkan.so.1' >/dev/null || compgen -G /usr/lib/libvulkan.so.1 >/dev/null ||
