@@ -167,6 +167,15 @@ impl DeviceChoice {
         self.open_with_adapter().map(|(device, _)| device)
     }
 
+    /// What a run's log says about its device: the concrete choice and, for wgpu, the adapter
+    /// (`wgpu:gpu on NVIDIA H100 (DiscreteGpu, Vulkan, driver ...)`).
+    pub fn describe(self, adapter: Option<&AdapterInfo>) -> String {
+        match adapter {
+            Some(adapter) => format!("{} on {adapter}", self.concrete()),
+            None => self.concrete().to_string(),
+        }
+    }
+
     /// Opens the device and, for wgpu, says which adapter it runs on.
     pub fn open_with_adapter(self) -> Result<(Device, Option<AdapterInfo>), DeviceError> {
         match self.concrete() {

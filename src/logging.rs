@@ -1,6 +1,7 @@
 //! The run's messages go through `tracing`: to stderr at the level `--quiet` / `--verbose` or
 //! `RUST_LOG` choose (default: warnings and errors), and, while a run directory is open, every
-//! `info` and above into its `train.log` whatever the terminal shows. Results a command prints
+//! `info` and above of octorm's own (other crates': warnings and errors) into its `train.log`
+//! whatever the terminal shows. Results a command prints
 //! for people (progress, tables, summaries) stay on stdout; `metrics.jsonl` is separate.
 
 use std::fs::File;
@@ -69,11 +70,13 @@ pub fn init(verbosity: i8) {
         .with_target(false)
         .without_time()
         .with_filter(stderr_filter);
+    // octorm's info and above; other crates' warnings and errors only (cubecl's autotune
+    // reports and ort's session set-up are info lines, hundreds of them in a wgpu run).
     let file = tracing_subscriber::fmt::layer()
         .with_writer(RunLogMaker)
         .with_ansi(false)
         .with_target(false)
-        .with_filter(LevelFilter::INFO);
+        .with_filter(EnvFilter::new("warn,octorm=info"));
     let _ = tracing_subscriber::registry()
         .with(stderr)
         .with(file)

@@ -389,6 +389,16 @@ fn toy_training_runs_on_wgpu() {
     );
     ok(&run);
     assert!(run.stdout.contains("training on wgpu"), "{}", run.stdout);
+    // The run's log names the adapter it ran on (here lavapipe's llvmpipe, a "Cpu" adapter).
+    let log = std::fs::read_to_string(run_dir.join("train.log")).unwrap();
+    let start_line = log
+        .lines()
+        .find(|l| l.contains(" start "))
+        .unwrap_or_default();
+    assert!(
+        start_line.contains("device wgpu on ") && start_line.contains(", Vulkan, driver "),
+        "{start_line}"
+    );
     assert!(
         run.stdout.contains("finished after 50 env steps"),
         "{}",

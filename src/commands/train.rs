@@ -43,9 +43,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         }
         (None, None) => unreachable!("clap requires --config without --resume"),
     };
-    let device = args
+    let (device, adapter) = args
         .device
-        .open()
+        .open_with_adapter()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
     let mut config = config;
     config.objects.onnx.gpu_device = Some(args.device.is_gpu());
@@ -63,6 +63,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
     };
     let opts = TrainOptions {
         device,
+        device_name: args.device.describe(adapter.as_ref()),
         run_dir: args.run_dir.clone(),
         resume: args.resume.clone(),
         name,
@@ -72,7 +73,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
     };
     println!(
         "training on {} for {} env steps (train ratio {}, {} world model)",
-        args.device.concrete(),
+        opts.device_name,
         config.train.total_steps,
         config.train.train_ratio,
         match config.world_model.modules {

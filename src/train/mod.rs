@@ -173,6 +173,8 @@ fn to_observation(b: &Batch, cfg: &WorldModelConfig, device: &Device) -> Observa
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
     pub device: Device,
+    /// The device as train.log names it (`DeviceChoice::describe`: the wgpu adapter included).
+    pub device_name: String,
     /// Where the run goes; a new `<run_root>/<name>-<timestamp>/` when `None`.
     pub run_dir: Option<PathBuf>,
     /// Continue the run in this directory.

@@ -146,7 +146,7 @@ impl<'a> Trainer<'a> {
             RunDir::create(&restored.run_path, resolved_toml)?
         };
         rd.log(&format!(
-            "{} {}: env {}; objects: {}; world model {:?} (feature dim {}); device {:?}",
+            "{} {}: env {}; objects: {}; world model {:?} (feature dim {}); device {}",
             if opts.resume.is_some() {
                 "resume"
             } else {
@@ -157,7 +157,7 @@ impl<'a> Trainer<'a> {
             perception.describe(),
             wm_cfg.modules,
             wm_cfg.feature_dim(),
-            opts.device
+            opts.device_name
         ));
 
         let Restored {
