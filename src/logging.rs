@@ -1,8 +1,8 @@
 //! The run's messages go through `tracing`: to stderr at the level `--quiet` / `--verbose` or
 //! `RUST_LOG` choose (default: warnings and errors), and, while a run directory is open, every
 //! `info` and above of octorm's own (other crates': warnings and errors) into its `train.log`
-//! whatever the terminal shows. Results a command prints
-//! for people (progress, tables, summaries) stay on stdout; `metrics.jsonl` is separate.
+//! whatever the terminal shows. Results a command prints for people (progress, tables,
+//! summaries) stay on stdout; `metrics.jsonl` is separate.
 
 use std::fs::File;
 use std::io::Write;
@@ -76,7 +76,11 @@ pub fn init(verbosity: i8) {
         .with_writer(RunLogMaker)
         .with_ansi(false)
         .with_target(false)
-        .with_filter(EnvFilter::new("warn,octorm=info"));
+        .with_filter(EnvFilter::new(concat!(
+            "warn,",
+            env!("CARGO_CRATE_NAME"),
+            "=info"
+        )));
     let _ = tracing_subscriber::registry()
         .with(stderr)
         .with(file)
