@@ -30,7 +30,7 @@ pub fn reference_scores(rom: &str) -> Option<(f64, f64)> {
 
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     let ckpt = checkpoint::resolve(&args.checkpoint)?;
-    let meta = checkpoint::load_meta(&ckpt)?;
+    let meta = checkpoint::load_policy_meta(&ckpt)?;
     let mut cfg = config::parse(
         &ckpt.join("meta.json").display().to_string(),
         &meta.config,

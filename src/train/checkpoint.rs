@@ -315,6 +315,11 @@ fn error_chain(e: &dyn std::error::Error) -> String {
 
 /// Checks every file `meta` lists (and `meta.json` itself) against its size and checksum.
 pub fn verify(ckpt: &Path, meta: &Meta) -> Result<(), CheckpointError> {
+    verify_files(ckpt, meta, None)
+}
+
+/// [`verify`] for `meta.json` and the listed files only (`None`: all of them).
+fn verify_files(ckpt: &Path, meta: &Meta, only: Option<&[&str]>) -> Result<(), CheckpointError> {
     if meta.version < 2 {
         return Ok(());
     }
@@ -327,7 +332,8 @@ pub fn verify(ckpt: &Path, meta: &Meta) -> Result<(), CheckpointError> {
             why: "its checksum does not match its contents: the file is damaged".into(),
         });
     }
-    for (name, sum) in &meta.files {
+    let wanted = |name: &str| only.is_none_or(|only| only.contains(&name));
+    for (name, sum) in meta.files.iter().filter(|(n, _)| wanted(n)) {
         let p = ckpt.join(name);
         let bytes = std::fs::read(&p).map_err(read_err(&p))?;
         if bytes.len() as u64 != sum.bytes || sha256_hex(&bytes) != sum.sha256 {
@@ -421,6 +427,24 @@ fn sweep_leftovers(dir: &Path) {
 
 /// Reads and checks `meta.json` of a checkpoint directory.
 pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
+    let meta = read_meta(ckpt)?;
+    verify(ckpt, &meta)?;
+    Ok(meta)
+}
+
+/// The files that playing a checkpoint's policy reads (`octorm eval`).
+pub const POLICY_FILES: [&str; 2] = ["world_model.safetensors", "agent.safetensors"];
+
+/// [`load_meta`] for a reader of [`POLICY_FILES`] only: the optimisers, the replay and the
+/// session are neither checked nor needed, so a copy of a checkpoint without them (most of its
+/// size is the replay) still evaluates.
+pub fn load_policy_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
+    let meta = read_meta(ckpt)?;
+    verify_files(ckpt, &meta, Some(&POLICY_FILES))?;
+    Ok(meta)
+}
+
+fn read_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
     let path = ckpt.join("meta.json");
     let bytes = std::fs::read(&path).map_err(read_err(&path))?;
     let value: serde_json::Value =
@@ -443,12 +467,10 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
             ),
         });
     }
-    let meta: Meta = serde_json::from_value(value).map_err(|e| CheckpointError::Corrupt {
+    serde_json::from_value(value).map_err(|e| CheckpointError::Corrupt {
         path,
         why: e.to_string(),
-    })?;
-    verify(ckpt, &meta)?;
-    Ok(meta)
+    })
 }
 
 /// The session of a checkpoint ([`super::session`]); `None` for checkpoints written before
