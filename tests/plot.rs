@@ -39,6 +39,15 @@ fn png_size_and_ink(path: &Path) -> ((u32, u32), usize) {
     (img.dimensions(), ink)
 }
 
+/// How many pixels of the PNG have exactly each of `colours`.
+fn colour_pixels(path: &Path, colours: &[[u8; 3]]) -> Vec<usize> {
+    let img = image::open(path).unwrap().to_rgb8();
+    colours
+        .iter()
+        .map(|c| img.pixels().filter(|p| p.0 == *c).count())
+        .collect()
+}
+
 /// Losses `octorm plot` draws a panel for: every `*_loss` and diagnostic with a value other
 /// than 0.
 fn loss_panels(metrics: &Path) -> usize {
@@ -142,6 +151,80 @@ fn train_then_plot_and_eval_histogram() {
     let (size, ink) = png_size_and_ink(&hist);
     assert_eq!(size, (800, 500));
     assert!(ink > 5_000, "eval-returns.png has {ink} non-white pixels");
+
+    // A copy of the checkpoint with only its meta.json and weights (no replay, optimisers or
+    // session: what outlives pruning when a run's checkpoints are copied as they are written)
+    // evaluates; one with damaged weights is refused.
+    let copies = dir.path().join("copies");
+    for (name, damaged) in [("step-000000300", false), ("damaged", true)] {
+        let copy = copies.join(name);
+        std::fs::create_dir_all(&copy).unwrap();
+        for f in ["meta.json", "world_model.safetensors", "agent.safetensors"] {
+            std::fs::copy(ckpt.join(f), copy.join(f)).unwrap();
+        }
+        if damaged {
+            std::fs::write(copy.join("agent.safetensors"), b"not the weights").unwrap();
+        }
+        let run = octorm(&[
+            "eval",
+            "--checkpoint",
+            copy.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--device",
+            "flex",
+        ]);
+        if damaged {
+            assert_ne!(run.code, 0, "{}", run.stdout);
+            assert!(
+                run.stderr.contains("agent.safetensors") && run.stderr.contains("damaged"),
+                "{}",
+                run.stderr
+            );
+            std::fs::remove_dir_all(&copy).unwrap();
+        } else {
+            ok(&run);
+            assert!(copy.join("eval.json").is_file());
+        }
+    }
+
+    // The eval result and a baseline over the training returns.
+    let out = dir.path().join("with-evals");
+    let evals = format!("greedy={}", copies.display());
+    let run = octorm(&[
+        "plot",
+        rd,
+        "--evals",
+        &evals,
+        "--baseline",
+        "random=-6.2",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    ok(&run);
+    assert_eq!(png_size_and_ink(&out.join("returns.png")).0, (1000, 600));
+    // The run is drawn in the first colour, the evals in the second, the baseline in the third
+    // (matplotlib's tab10): the second and third appear only once there is something to draw.
+    let (orange, green) = ([255, 127, 14], [44, 160, 44]);
+    let with = colour_pixels(&out.join("returns.png"), &[orange, green]);
+    let without = colour_pixels(&returns, &[orange, green]);
+    assert!(
+        with[0] > 100 && with[1] > 100 && without == [0, 0],
+        "eval and baseline pixels {with:?} with them, {without:?} without"
+    );
+    // Evals alone make a returns sheet and no loss sheet.
+    let out = dir.path().join("evals-only");
+    let run = octorm(&["plot", "--evals", &evals, "-o", out.to_str().unwrap()]);
+    ok(&run);
+    let (size, ink) = png_size_and_ink(&out.join("returns.png"));
+    assert_eq!(size, (1000, 600));
+    assert!(ink > 5_000, "{ink} non-white pixels");
+    assert!(!out.join("losses.png").exists());
+    assert!(
+        run.stdout.contains("no train step is logged"),
+        "{}",
+        run.stdout
+    );
 }
 
 #[test]
@@ -195,6 +278,22 @@ fn empty_missing_and_foreign_metrics_are_refused() {
         Some(b"{\"step\": 3, \"kind\": \"later\"}\n"),
         "nothing to plot",
     );
+
+    // --evals on a folder without eval results is refused, naming it.
+    let bare = dir.path().join("csv");
+    let evals = format!("greedy={}", bare.display());
+    let run = octorm(&["plot", "--evals", &evals, "-o", out.to_str().unwrap()]);
+    assert_eq!(run.code, 2, "{}{}", run.stdout, run.stderr);
+    assert!(
+        run.stderr
+            .contains(&format!("no eval.json in {}", bare.display())),
+        "{}",
+        run.stderr
+    );
+    // A baseline that is not a number is a usage error.
+    let run = octorm(&["plot", "--evals", &evals, "--baseline", "random=low"]);
+    assert_eq!(run.code, 2, "{}", run.stderr);
+    assert!(run.stderr.contains("NAME=VALUE"), "{}", run.stderr);
 
     // A malformed --group is a usage error.
     let run = octorm(&["plot", "--group", "no-equals-sign"]);

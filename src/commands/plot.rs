@@ -1,6 +1,6 @@
 //! `octorm plot`: learning curves (episode returns, losses) from run directories as PNG.
 
-use crate::plot::{self, Series};
+use crate::plot::{self, Baseline, EvalSeries, Overlays, Series};
 use anyhow::Context;
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -9,12 +9,21 @@ use std::process::ExitCode;
 #[derive(Debug, Args)]
 pub struct PlotArgs {
     /// Run directories (or their metrics.jsonl files), each drawn as its own curve.
-    #[arg(value_name = "RUN_DIR", required_unless_present = "group")]
+    #[arg(value_name = "RUN_DIR", required_unless_present_any = ["group", "evals"])]
     pub runs: Vec<PathBuf>,
     /// Runs drawn as one curve (the seeds of one config, say): their mean, with a band from
     /// the lowest to the highest run. `--group both=runs/s0,runs/s1,runs/s2`; repeatable.
     #[arg(long, value_name = "NAME=DIR,DIR,...", value_parser = parse_group)]
     pub group: Vec<Group>,
+    /// `octorm eval` results drawn on returns.png as points with one standard deviation each
+    /// side: every eval.json in DIR, DIR/* and DIR/checkpoints/* (a run directory, or a folder
+    /// of checkpoint copies that outlived pruning). `--evals greedy=runs/boxing`; repeatable.
+    #[arg(long, value_name = "NAME=DIR", value_parser = parse_evals)]
+    pub evals: Vec<Named<PathBuf>>,
+    /// A dashed horizontal line on returns.png, such as the random policy's score:
+    /// `--baseline random=0.1`; repeatable.
+    #[arg(long, value_name = "NAME=VALUE", value_parser = parse_baseline)]
+    pub baseline: Vec<Named<f64>>,
     /// Where returns.png and losses.png go (default: the run's directory when one run is
     /// given, else `plots`).
     #[arg(long, short, value_name = "DIR")]
@@ -30,6 +39,40 @@ pub struct PlotArgs {
 pub struct Group {
     pub name: String,
     pub runs: Vec<PathBuf>,
+}
+
+/// `NAME=VALUE` of `--evals` and `--baseline`.
+#[derive(Debug, Clone)]
+pub struct Named<T> {
+    pub name: String,
+    pub value: T,
+}
+
+fn parse_named<T>(
+    s: &str,
+    what: &str,
+    value: impl FnOnce(&str) -> Option<T>,
+) -> Result<Named<T>, String> {
+    let bad = || format!("expected NAME={what} (a name for the legend, then {what})");
+    let (name, v) = s.split_once('=').ok_or_else(bad)?;
+    let (name, v) = (name.trim(), v.trim());
+    if name.is_empty() || v.is_empty() {
+        return Err(bad());
+    }
+    Ok(Named {
+        name: name.to_string(),
+        value: value(v).ok_or_else(bad)?,
+    })
+}
+
+fn parse_evals(s: &str) -> Result<Named<PathBuf>, String> {
+    parse_named(s, "DIR", |v| Some(PathBuf::from(v)))
+}
+
+fn parse_baseline(s: &str) -> Result<Named<f64>, String> {
+    parse_named(s, "VALUE", |v| {
+        v.parse::<f64>().ok().filter(|x| x.is_finite())
+    })
 }
 
 fn parse_group(s: &str) -> Result<Group, String> {
@@ -81,6 +124,26 @@ pub fn run(args: PlotArgs) -> anyhow::Result<ExitCode> {
             grouped: true,
         });
     }
+    let overlays = Overlays {
+        evals: args
+            .evals
+            .iter()
+            .map(|e| {
+                Ok(EvalSeries {
+                    label: e.name.clone(),
+                    points: plot::read_evals(&e.value).map_err(plot::PlotError::from)?,
+                })
+            })
+            .collect::<anyhow::Result<_>>()?,
+        baselines: args
+            .baseline
+            .iter()
+            .map(|b| Baseline {
+                label: b.name.clone(),
+                value: b.value,
+            })
+            .collect(),
+    };
     let out = match (&args.out, args.runs.as_slice(), args.group.is_empty()) {
         (Some(out), _, _) => out.clone(),
         (None, [run], true) => plot::metrics_path(run)
@@ -89,7 +152,7 @@ pub fn run(args: PlotArgs) -> anyhow::Result<ExitCode> {
         _ => PathBuf::from("plots"),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let written = plot::write_sheets(&series, args.window as usize, &out)?;
+    let written = plot::write_sheets(&series, &overlays, args.window as usize, &out)?;
     for w in &written {
         println!(
             "wrote {} ({}x{}, {})",
@@ -123,6 +186,29 @@ mod tests {
         for bad in ["runs/a", "=runs/a", "x=", "x=,"] {
             assert!(parse_group(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn evals_and_baselines_parse() {
+        let e = parse_evals("greedy=runs/boxing").unwrap();
+        assert_eq!(
+            (e.name.as_str(), e.value),
+            ("greedy", PathBuf::from("runs/boxing"))
+        );
+        let b = parse_baseline(" random = -6.2").unwrap();
+        assert_eq!((b.name.as_str(), b.value), ("random", -6.2));
+        for bad in [
+            "random",
+            "=1",
+            "random=",
+            "random=abc",
+            "random=NaN",
+            "random=inf",
+        ] {
+            let e = parse_baseline(bad).unwrap_err();
+            assert!(e.contains("NAME=VALUE"), "{bad}: {e}");
+        }
+        assert!(parse_evals("runs/boxing").is_err());
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! The sheets, drawn by plotters into an RGB buffer and written as PNG by `image` (plotters'
 //! own encoder would bring a second `image` version).
 
-use super::{Curve, PlotError, Series};
+use super::{Curve, Overlays, PlotError, Series};
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
@@ -95,15 +95,26 @@ fn legend_label(s: &Series) -> String {
     }
 }
 
-/// Sheet 1: every series' smoothed episode return against env steps, with a legend.
+/// Sheet 1: every series' smoothed episode return against env steps, then the eval results
+/// (mean with a bar of one standard deviation each side, joined) and the baselines (dashed),
+/// with a legend.
 pub fn returns_sheet(
     series: &[Series],
     curves: &[Curve],
+    overlays: &Overlays,
     title: &str,
     path: &Path,
 ) -> Result<(u32, u32), PlotError> {
     render(path, RETURNS_SIZE, |root| {
-        let (x, y) = ranges(curves);
+        let mut extra: Vec<(f64, f64, f64)> = overlays
+            .evals
+            .iter()
+            .flat_map(|e| &e.points)
+            .map(|p| (p.step as f64, p.mean - p.std, p.mean + p.std))
+            .collect();
+        extra.extend(overlays.baselines.iter().map(|b| (0.0, b.value, b.value)));
+        let (x, y) = ranges(curves, &extra);
+        let x_end = x.end;
         let mut chart = ChartBuilder::on(root)
             .caption(title, (FAMILY, 22))
             .margin(16)
@@ -113,6 +124,58 @@ pub fn returns_sheet(
         mesh(&mut chart, "env steps", "episode return", 16)?;
         for (i, (s, c)) in series.iter().zip(curves).enumerate() {
             draw_curve(&mut chart, c, color(i), Some(legend_label(s)))?;
+        }
+        let mut next = series.len();
+        for e in &overlays.evals {
+            let c = color(next);
+            next += 1;
+            // The bars as plain lines: plotters' ErrorBar needs a feature of its own.
+            chart.draw_series(e.points.iter().map(|p| {
+                let x = p.step as f64;
+                PathElement::new(
+                    vec![(x, p.mean - p.std), (x, p.mean + p.std)],
+                    c.stroke_width(2),
+                )
+            }))?;
+            chart.draw_series(
+                e.points
+                    .iter()
+                    .map(|p| Circle::new((p.step as f64, p.mean), 4, c.filled())),
+            )?;
+            let fewest = e.points.iter().map(|p| p.episodes).min().unwrap_or(0);
+            let most = e.points.iter().map(|p| p.episodes).max().unwrap_or(0);
+            let episodes = if fewest == most {
+                format!("{most}")
+            } else {
+                format!("{fewest}–{most}")
+            };
+            chart
+                .draw_series(LineSeries::new(
+                    e.points.iter().map(|p| (p.step as f64, p.mean)),
+                    c.stroke_width(2),
+                ))?
+                .label(format!(
+                    "{} (eval, mean ± std of {episodes} episodes)",
+                    e.label
+                ))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+        }
+        for b in &overlays.baselines {
+            let c = color(next);
+            next += 1;
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(0.0, b.value), (x_end, b.value)],
+                    8,
+                    6,
+                    c.stroke_width(2),
+                ))?
+                .label(format!("{} = {}", b.label, value_label(b.value)))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 8, y)], c.stroke_width(2))
+                });
         }
         chart
             .configure_series_labels()
@@ -157,7 +220,7 @@ pub fn loss_sheet(
         }
         let cells = body.split_evenly((rows as usize, LOSS_COLUMNS as usize));
         for ((name, curves), cell) in panels.iter().zip(&cells) {
-            let (x, y) = ranges(curves);
+            let (x, y) = ranges(curves, &[]);
             let mut chart = ChartBuilder::on(cell)
                 .caption(name, (FAMILY, 15))
                 .margin(8)
@@ -307,7 +370,8 @@ fn draw_curve(
 }
 
 /// The axes' ranges: env steps from 0, values with a margin so no line runs along a border.
-fn ranges(curves: &[Curve]) -> (Range<f64>, Range<f64>) {
+/// `extra` holds further `(step, low, high)` spans to keep in view (eval bars, baselines).
+fn ranges(curves: &[Curve], extra: &[(f64, f64, f64)]) -> (Range<f64>, Range<f64>) {
     let (mut x1, mut lo, mut hi) = (0f64, f64::INFINITY, f64::NEG_INFINITY);
     let mut see = |x: f64, a: f64, b: f64| {
         x1 = x1.max(x);
@@ -327,6 +391,9 @@ fn ranges(curves: &[Curve]) -> (Range<f64>, Range<f64>) {
                 }
             }
         }
+    }
+    for &(x, a, b) in extra {
+        see(x, a, b);
     }
     if lo > hi {
         (lo, hi) = (0.0, 1.0);
@@ -398,12 +465,16 @@ mod tests {
             raw: vec![(10.0, 3.0)],
             smooth: vec![(10.0, 3.0)],
         };
-        let (x, y) = ranges(&[flat]);
+        let (x, y) = ranges(&[flat], &[]);
         assert_eq!(x.start, 0.0);
         assert!(x.end > 10.0);
         assert!(y.start < 3.0 && y.end > 3.0);
-        let (x, y) = ranges(&[Curve::Group(vec![])]);
+        let (x, y) = ranges(&[Curve::Group(vec![])], &[]);
         assert!(x.end > x.start && y.end > y.start);
+        // Eval bars and baselines stay in view.
+        let (x, y) = ranges(&[], &[(5000.0, -8.0, 2.0), (0.0, 12.0, 12.0)]);
+        assert!(x.end > 5000.0);
+        assert!(y.start < -8.0 && y.end > 12.0);
     }
 
     #[test]

@@ -37,11 +37,32 @@ pub enum MetricsError {
     },
 }
 
+/// `eval.json` results that cannot be read (`octorm plot --evals`).
+#[derive(Debug, thiserror::Error)]
+pub enum EvalsError {
+    #[error(
+        "no eval.json in {} (looked in it, its subdirectories and its checkpoints/*): \
+         run `octorm eval --checkpoint CKPT` first",
+        dir.display()
+    )]
+    None { dir: PathBuf },
+    #[error("cannot read {}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: not an eval.json of `octorm eval` ({why})", path.display())]
+    Foreign { path: PathBuf, why: String },
+}
+
 /// Why a plot could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
     #[error(transparent)]
     Metrics(#[from] MetricsError),
+    #[error(transparent)]
+    Evals(#[from] EvalsError),
     #[error("nothing to plot: no episode has ended and no train step is logged in {runs}")]
     Nothing { runs: String },
     #[error("cannot draw {}: {message}", path.display())]
@@ -57,7 +78,10 @@ pub enum PlotError {
 impl PlotError {
     /// The input is at fault (exit code 2), not the machine.
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, Self::Metrics(_) | Self::Nothing { .. })
+        matches!(
+            self,
+            Self::Metrics(_) | Self::Evals(_) | Self::Nothing { .. }
+        )
     }
 }
 
@@ -98,6 +122,87 @@ pub fn read_metrics(path: &Path) -> Result<Metrics, MetricsError> {
         }
     })?;
     parse(path, &text)
+}
+
+/// One `octorm eval` result: the checkpoint's env step and the returns' mean and spread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalPoint {
+    pub step: u64,
+    pub mean: f64,
+    pub std: f64,
+    pub episodes: u64,
+}
+
+/// Named eval results (`--evals NAME=DIR`), drawn on `returns.png` as points with their
+/// standard deviation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalSeries {
+    pub label: String,
+    pub points: Vec<EvalPoint>,
+}
+
+/// A horizontal reference line on `returns.png` (`--baseline random=-6.2`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baseline {
+    pub label: String,
+    pub value: f64,
+}
+
+/// What `returns.png` draws besides the runs' training returns.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Overlays {
+    pub evals: Vec<EvalSeries>,
+    pub baselines: Vec<Baseline>,
+}
+
+/// Every `eval.json` of `dir`: the file itself, `dir/eval.json`, `dir/*/eval.json` (a folder of
+/// checkpoints) and `dir/checkpoints/*/eval.json` (a run directory), ordered by env step.
+/// Checkpoints are pruned as a run goes on, so the eval results of early ones are often kept
+/// in copies elsewhere: any folder of them will do.
+pub fn read_evals(dir: &Path) -> Result<Vec<EvalPoint>, EvalsError> {
+    let mut files = Vec::new();
+    if dir.is_file() {
+        files.push(dir.to_path_buf());
+    } else {
+        files.push(dir.join("eval.json"));
+        for sub in [dir.to_path_buf(), dir.join("checkpoints")] {
+            if let Ok(entries) = std::fs::read_dir(&sub) {
+                files.extend(entries.flatten().map(|e| e.path().join("eval.json")));
+            }
+        }
+        files.retain(|f| f.is_file());
+    }
+    if files.is_empty() {
+        return Err(EvalsError::None {
+            dir: dir.to_path_buf(),
+        });
+    }
+    let mut points = files
+        .iter()
+        .map(|f| read_eval(f))
+        .collect::<Result<Vec<_>, _>>()?;
+    points.sort_by_key(|p| p.step);
+    Ok(points)
+}
+
+fn read_eval(path: &Path) -> Result<EvalPoint, EvalsError> {
+    let foreign = |why: &str| EvalsError::Foreign {
+        path: path.to_path_buf(),
+        why: why.into(),
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| EvalsError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| foreign(&format!("not JSON: {e}")))?;
+    let int = |k: &str| v.get(k).and_then(Value::as_u64);
+    let real = |k: &str| v.get(k).and_then(Value::as_f64).filter(|x| x.is_finite());
+    Ok(EvalPoint {
+        step: int("env_steps").ok_or_else(|| foreign("no \"env_steps\" whole number"))?,
+        mean: real("mean_return").ok_or_else(|| foreign("no finite \"mean_return\""))?,
+        std: real("std_return").ok_or_else(|| foreign("no finite \"std_return\""))?,
+        episodes: int("episodes").ok_or_else(|| foreign("no \"episodes\" whole number"))?,
+    })
 }
 
 /// Values of `train` lines that get a panel beside the losses: what README's "when a policy does
@@ -394,19 +499,26 @@ pub struct Written {
     pub what: String,
 }
 
-/// Writes `returns.png` (episode return against env steps) and `losses.png` (one panel per
-/// loss) into `out`; a sheet with nothing to show yet is left out.
+/// Writes `returns.png` (episode return against env steps, with `overlays`' eval results and
+/// baselines) and `losses.png` (one panel per loss) into `out`; a sheet with nothing to show
+/// yet is left out.
 pub fn write_sheets(
     series: &[Series],
+    overlays: &Overlays,
     window: usize,
     out: &Path,
 ) -> Result<Vec<Written>, PlotError> {
     let mut written = Vec::new();
     let returns: Vec<Curve> = series.iter().map(|s| s.curve(None, window)).collect();
-    if returns.iter().any(|c| !c.is_empty()) {
+    let evals = overlays.evals.iter().any(|e| !e.points.is_empty());
+    if returns.iter().any(|c| !c.is_empty()) || evals {
         let path = out.join("returns.png");
-        let title = format!("episode return (mean of the last {window} episodes)");
-        let size = draw::returns_sheet(series, &returns, &title, &path)?;
+        let title = if series.is_empty() {
+            "evaluation return".to_string()
+        } else {
+            format!("episode return (mean of the last {window} episodes)")
+        };
+        let size = draw::returns_sheet(series, &returns, overlays, &title, &path)?;
         written.push(Written {
             path,
             size,
@@ -523,6 +635,59 @@ mod tests {
         assert!(matches!(e, MetricsError::Foreign { line: 2, .. }), "{e}");
         let e = read_metrics(&dir.path().join("nope.jsonl")).unwrap_err();
         assert!(e.to_string().contains("nope.jsonl"), "{e}");
+    }
+
+    #[test]
+    fn evals_are_read_from_a_run_or_a_folder_of_checkpoints() {
+        let dir = tempfile::tempdir().unwrap();
+        let eval = |step: u64, mean: f64| {
+            format!(
+                r#"{{"env_steps":{step},"episodes":20,"mean_return":{mean},"std_return":1.5,"returns":[]}}"#
+            )
+        };
+        let run = dir.path().join("run");
+        for (step, mean) in [(4000, 2.0), (2000, -1.0)] {
+            let ckpt = run.join(format!("checkpoints/step-{step:09}"));
+            std::fs::create_dir_all(&ckpt).unwrap();
+            std::fs::write(ckpt.join("eval.json"), eval(step, mean)).unwrap();
+        }
+        // A checkpoint without an eval is passed over.
+        std::fs::create_dir_all(run.join("checkpoints/step-000006000")).unwrap();
+        let points = read_evals(&run).unwrap();
+        assert_eq!(
+            points,
+            vec![
+                EvalPoint {
+                    step: 2000,
+                    mean: -1.0,
+                    std: 1.5,
+                    episodes: 20
+                },
+                EvalPoint {
+                    step: 4000,
+                    mean: 2.0,
+                    std: 1.5,
+                    episodes: 20
+                }
+            ]
+        );
+        // The checkpoints folder itself, and one file, read the same.
+        assert_eq!(read_evals(&run.join("checkpoints")).unwrap(), points);
+        let one = run.join("checkpoints/step-000004000/eval.json");
+        assert_eq!(read_evals(&one).unwrap(), points[1..]);
+
+        let e = read_evals(dir.path().join("nope").as_path()).unwrap_err();
+        assert!(matches!(e, EvalsError::None { .. }), "{e}");
+        assert!(e.to_string().contains("octorm eval"), "{e}");
+        std::fs::write(&one, r#"{"env_steps": 4000, "mean_return": null}"#).unwrap();
+        let e = read_evals(&run).unwrap_err().to_string();
+        assert!(
+            e.contains("step-000004000/eval.json") && e.contains("mean_return"),
+            "{e}"
+        );
+        std::fs::write(&one, "step,mean\n").unwrap();
+        let e = read_evals(&run).unwrap_err().to_string();
+        assert!(e.contains("not JSON"), "{e}");
     }
 
     #[test]
