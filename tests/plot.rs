@@ -155,17 +155,14 @@ fn train_then_plot_and_eval_histogram() {
     // A copy of the checkpoint with only its meta.json and weights (no replay, optimisers or
     // session: what outlives pruning when a run's checkpoints are copied as they are written)
     // evaluates; one with damaged weights is refused.
-    let copies = dir.path().join("copies");
-    for (name, damaged) in [("step-000000300", false), ("damaged", true)] {
-        let copy = copies.join(name);
-        std::fs::create_dir_all(&copy).unwrap();
+    let copy_weights = |copy: &Path| {
+        std::fs::create_dir_all(copy).unwrap();
         for f in ["meta.json", "world_model.safetensors", "agent.safetensors"] {
             std::fs::copy(ckpt.join(f), copy.join(f)).unwrap();
         }
-        if damaged {
-            std::fs::write(copy.join("agent.safetensors"), b"not the weights").unwrap();
-        }
-        let run = octorm(&[
+    };
+    let eval_copy = |copy: &Path| {
+        octorm(&[
             "eval",
             "--checkpoint",
             copy.to_str().unwrap(),
@@ -173,20 +170,23 @@ fn train_then_plot_and_eval_histogram() {
             "1",
             "--device",
             "flex",
-        ]);
-        if damaged {
-            assert_ne!(run.code, 0, "{}", run.stdout);
-            assert!(
-                run.stderr.contains("agent.safetensors") && run.stderr.contains("damaged"),
-                "{}",
-                run.stderr
-            );
-            std::fs::remove_dir_all(&copy).unwrap();
-        } else {
-            ok(&run);
-            assert!(copy.join("eval.json").is_file());
-        }
-    }
+        ])
+    };
+    let copies = dir.path().join("copies");
+    let copy = copies.join("step-000000300");
+    copy_weights(&copy);
+    ok(&eval_copy(&copy));
+    assert!(copy.join("eval.json").is_file());
+    let damaged = dir.path().join("damaged");
+    copy_weights(&damaged);
+    std::fs::write(damaged.join("agent.safetensors"), b"not the weights").unwrap();
+    let run = eval_copy(&damaged);
+    assert_ne!(run.code, 0, "{}", run.stdout);
+    assert!(
+        run.stderr.contains("agent.safetensors") && run.stderr.contains("damaged"),
+        "{}",
+        run.stderr
+    );
 
     // The eval result and a baseline over the training returns.
     let out = dir.path().join("with-evals");

@@ -19,11 +19,11 @@ pub struct PlotArgs {
     /// side: every eval.json in DIR, DIR/* and DIR/checkpoints/* (a run directory, or a folder
     /// of checkpoint copies that outlived pruning). `--evals greedy=runs/boxing`; repeatable.
     #[arg(long, value_name = "NAME=DIR", value_parser = parse_evals)]
-    pub evals: Vec<Named<PathBuf>>,
+    pub evals: Vec<(String, PathBuf)>,
     /// A dashed horizontal line on returns.png, such as the random policy's score:
     /// `--baseline random=0.1`; repeatable.
     #[arg(long, value_name = "NAME=VALUE", value_parser = parse_baseline)]
-    pub baseline: Vec<Named<f64>>,
+    pub baseline: Vec<Baseline>,
     /// Where returns.png and losses.png go (default: the run's directory when one run is
     /// given, else `plots`).
     #[arg(long, short, value_name = "DIR")]
@@ -41,38 +41,30 @@ pub struct Group {
     pub runs: Vec<PathBuf>,
 }
 
-/// `NAME=VALUE` of `--evals` and `--baseline`.
-#[derive(Debug, Clone)]
-pub struct Named<T> {
-    pub name: String,
-    pub value: T,
-}
-
+/// `NAME=VALUE` of `--evals` and `--baseline`: the legend's name and the parsed value.
 fn parse_named<T>(
     s: &str,
     what: &str,
     value: impl FnOnce(&str) -> Option<T>,
-) -> Result<Named<T>, String> {
+) -> Result<(String, T), String> {
     let bad = || format!("expected NAME={what} (a name for the legend, then {what})");
     let (name, v) = s.split_once('=').ok_or_else(bad)?;
     let (name, v) = (name.trim(), v.trim());
     if name.is_empty() || v.is_empty() {
         return Err(bad());
     }
-    Ok(Named {
-        name: name.to_string(),
-        value: value(v).ok_or_else(bad)?,
-    })
+    Ok((name.to_string(), value(v).ok_or_else(bad)?))
 }
 
-fn parse_evals(s: &str) -> Result<Named<PathBuf>, String> {
+fn parse_evals(s: &str) -> Result<(String, PathBuf), String> {
     parse_named(s, "DIR", |v| Some(PathBuf::from(v)))
 }
 
-fn parse_baseline(s: &str) -> Result<Named<f64>, String> {
-    parse_named(s, "VALUE", |v| {
+fn parse_baseline(s: &str) -> Result<Baseline, String> {
+    let (label, value) = parse_named(s, "VALUE", |v| {
         v.parse::<f64>().ok().filter(|x| x.is_finite())
-    })
+    })?;
+    Ok(Baseline { label, value })
 }
 
 fn parse_group(s: &str) -> Result<Group, String> {
@@ -128,21 +120,14 @@ pub fn run(args: PlotArgs) -> anyhow::Result<ExitCode> {
         evals: args
             .evals
             .iter()
-            .map(|e| {
+            .map(|(label, dir)| {
                 Ok(EvalSeries {
-                    label: e.name.clone(),
-                    points: plot::read_evals(&e.value).map_err(plot::PlotError::from)?,
+                    label: label.clone(),
+                    points: plot::read_evals(dir).map_err(plot::PlotError::from)?,
                 })
             })
             .collect::<anyhow::Result<_>>()?,
-        baselines: args
-            .baseline
-            .iter()
-            .map(|b| Baseline {
-                label: b.name.clone(),
-                value: b.value,
-            })
-            .collect(),
+        baselines: args.baseline.clone(),
     };
     let out = match (&args.out, args.runs.as_slice(), args.group.is_empty()) {
         (Some(out), _, _) => out.clone(),
@@ -191,12 +176,9 @@ mod tests {
     #[test]
     fn evals_and_baselines_parse() {
         let e = parse_evals("greedy=runs/boxing").unwrap();
-        assert_eq!(
-            (e.name.as_str(), e.value),
-            ("greedy", PathBuf::from("runs/boxing"))
-        );
+        assert_eq!(e, ("greedy".into(), PathBuf::from("runs/boxing")));
         let b = parse_baseline(" random = -6.2").unwrap();
-        assert_eq!((b.name.as_str(), b.value), ("random", -6.2));
+        assert_eq!((b.label.as_str(), b.value), ("random", -6.2));
         for bad in [
             "random",
             "=1",
