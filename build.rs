@@ -3,8 +3,10 @@ use std::path::{Path, PathBuf};
 fn main() {
     // ale-sys builds ALE's C++ core as a static library but does not declare its runtime
     // dependencies; without these the final link fails on libstdc++ symbols and zlib's inflate.
-    println!("cargo:rustc-link-lib=stdc++");
-    println!("cargo:rustc-link-lib=z");
+    if std::env::var_os("CARGO_FEATURE_ATARI").is_some() {
+        println!("cargo:rustc-link-lib=stdc++");
+        println!("cargo:rustc-link-lib=z");
+    }
     println!("cargo:rerun-if-changed=build.rs");
     embed_configs();
 }

@@ -51,6 +51,7 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
     // [env]
     let e = &c.env;
     match e.kind {
+        #[cfg(feature = "atari")]
         EnvKind::Atari => {
             let known = crate::env::atari::is_known_game(&e.game);
             v.check(known, "env.game", || {
@@ -61,6 +62,11 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
                 )
             });
         }
+        #[cfg(not(feature = "atari"))]
+        EnvKind::Atari => v.check(false, "env.kind", || {
+            "this octorm was built without the `atari` feature (no ALE), so it has no Atari games"
+                .to_string()
+        }),
         EnvKind::Catch => {
             let k = &e.catch;
             v.at_least("env.catch.size", k.size, 16);

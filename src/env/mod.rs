@@ -3,6 +3,7 @@
 //! `terminated`, `truncated` and `life_lost` are three different facts and stay separate here;
 //! the replay buffer decides what it stores as a termination (SPEC.md section 1).
 
+#[cfg(feature = "atari")]
 pub mod atari;
 pub mod catch;
 pub mod hollow_knight;
@@ -161,6 +162,10 @@ pub trait Env {
 pub enum EnvError {
     #[error("unknown Atari game `{0}`")]
     UnknownGame(String),
+    #[error(
+        "this octorm was built without the `atari` feature (no ALE); rebuild with it to play `{0}`"
+    )]
+    NoAtari(String),
     #[error("cannot write the ROM for `{game}` to {path}")]
     RomWrite {
         game: String,
@@ -181,7 +186,10 @@ pub enum EnvError {
 /// Builds the environment a config names.
 pub fn make(config: &EnvSection) -> Result<Box<dyn Env>, EnvError> {
     match config.kind {
+        #[cfg(feature = "atari")]
         EnvKind::Atari => Ok(Box::new(atari::AtariEnv::new(config)?)),
+        #[cfg(not(feature = "atari"))]
+        EnvKind::Atari => Err(EnvError::NoAtari(config.game.clone())),
         EnvKind::Catch => Ok(Box::new(catch::CatchEnv::new(&config.catch))),
         EnvKind::HollowKnight => Ok(Box::new(hollow_knight::HollowKnightEnv::new(config)?)),
     }

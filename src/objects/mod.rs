@@ -173,8 +173,10 @@ pub enum BuildError {
     #[error("cannot load the annotation set {}", path.display())]
     Annotations {
         path: PathBuf,
+        // Boxed, as `Onnx`'s: with Windows' larger `PathBuf` and `io::Error` an unboxed
+        // `AnnotationError` makes every `Result<_, BuildError>` over clippy's size limit.
         #[source]
-        source: AnnotationError,
+        source: Box<AnnotationError>,
     },
     #[error(transparent)]
     Builtin(#[from] builtin::BuiltinError),
@@ -292,7 +294,7 @@ pub fn load_for(section: &ObjectsSection) -> Result<AnnotationSet, BuildError> {
     let path = resolve_annotations(path);
     let set = AnnotationSet::load(&path).map_err(|source| BuildError::Annotations {
         path: path.clone(),
-        source,
+        source: Box::new(source),
     })?;
     if !section.names.is_empty() && set.names() != section.names.as_slice() {
         return Err(BuildError::NamesDiffer {

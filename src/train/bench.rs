@@ -133,7 +133,7 @@ fn random_replay(c: &Config, obj_dim: usize, actions: usize, steps: usize) -> Re
     let mut replay = ReplayBuffer::new(cfg.clone());
     let s = cfg.image_size;
     for i in 0..steps {
-        let frame: Vec<u8> = (0..s * s * 3).map(|_| rng.random()).collect();
+        let frame: Vec<u8> = (0..s * s * 3).map(|_| rng.random::<u8>()).collect();
         let objects: Vec<f32> = (0..cfg.num_objects * cfg.obj_dim)
             .map(|_| rng.random::<f32>() - 0.5)
             .collect();
@@ -241,7 +241,9 @@ pub fn run_case(
     };
     for i in 0..(t.env_context + 4 + warmup + reps.max(1)) {
         let perceived = super::Perceived {
-            frame: (0..side * side * 3).map(|_| act_rng.random()).collect(),
+            frame: (0..side * side * 3)
+                .map(|_| act_rng.random::<u8>())
+                .collect(),
             objects: (0..k * wm_cfg.obj_dim)
                 .map(|_| act_rng.random::<f32>() - 0.5)
                 .collect(),
