@@ -4,10 +4,14 @@
 # headers xcap builds against (libxcb with randr, PipeWire, libgbm, Wayland; libclang for
 # bindgen), pkg-config, and Xvfb for its end-to-end tests; for the `wgpu` feature's tests, the
 # Vulkan loader and Mesa's lavapipe (a Vulkan driver on the CPU), with vulkaninfo. Idempotent;
-# installs nothing that is already there.
+# installs nothing that is already there. `scripts/deps.sh --windows-cross` also installs
+# MinGW-w64, the linker of the Windows bridge build (`scripts/windows-bridge.sh`).
 set -euo pipefail
 
 missing=()
+if [ "${1:-}" = "--windows-cross" ]; then
+  command -v x86_64-w64-mingw32-gcc >/dev/null 2>&1 || missing+=(gcc-mingw-w64-x86-64)
+fi
 command -v cmake >/dev/null 2>&1 || missing+=(cmake)
 command -v g++ >/dev/null 2>&1 || command -v c++ >/dev/null 2>&1 || missing+=(g++)
 command -v make >/dev/null 2>&1 || missing+=(make)

@@ -2,8 +2,8 @@
 # Builds octorm for the Windows game machine of a Hollow Knight run (`octorm hk-bridge`) on this
 # Linux machine: without ALE (`--no-default-features --features bridge`; the game machine plays
 # no Atari, and ALE's C++ core would need a C++ cross toolchain), for x86_64-pc-windows-gnu,
-# linked by MinGW-w64. Installs the Rust target (rustup, from static.rust-lang.org) and Debian's
-# MinGW-w64 when they are missing. Prints the path of the .exe to copy over.
+# linked by MinGW-w64. Installs the Rust target (rustup, from static.rust-lang.org) and, through
+# scripts/deps.sh, MinGW-w64 when they are missing. Prints the path of the .exe to copy over.
 #
 #   scripts/windows-bridge.sh            # release build
 #   scripts/windows-bridge.sh --check    # type-check only (a minute or two once warm)
@@ -16,16 +16,7 @@ if ! command -v rustup >/dev/null 2>&1; then
   exit 1
 fi
 rustup target list --installed | grep -qx "$target" || rustup target add "$target"
-if ! command -v x86_64-w64-mingw32-gcc >/dev/null 2>&1; then
-  if ! command -v apt-get >/dev/null 2>&1; then
-    echo "scripts/windows-bridge.sh: no apt-get here; install MinGW-w64 (x86_64-w64-mingw32-gcc)" >&2
-    exit 1
-  fi
-  sudo=""
-  [ "$(id -u)" -eq 0 ] || sudo="sudo"
-  $sudo apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq gcc-mingw-w64-x86-64 >/dev/null
-fi
+scripts/deps.sh --windows-cross
 export CARGO_TARGET_X86_64_PC_WINDOWS_GNU_LINKER=x86_64-w64-mingw32-gcc
 
 args=(--locked --target "$target" --no-default-features --features bridge)
