@@ -42,13 +42,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         .open()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
     let mut wm: WorldModel = meta.world_model.init(&device);
-    checkpoint::load_weights(&mut wm, &ckpt.join("world_model.safetensors"))?;
+    checkpoint::load_weights(&mut wm, &ckpt.join(checkpoint::WORLD_MODEL_FILE))?;
     let wm = {
         use burn::module::Module;
         wm.valid()
     };
     let mut agent = Agent::new(meta.agent.clone(), &device);
-    checkpoint::load_weights(&mut agent.nets, &ckpt.join("agent.safetensors"))?;
+    checkpoint::load_weights(&mut agent.nets, &ckpt.join(checkpoint::AGENT_FILE))?;
 
     let mut env = env::make(&cfg.env).context("cannot build the environment")?;
     let mut perception = Perception::new(&cfg, env.as_ref())?;

@@ -222,7 +222,7 @@ fn write_checkpoint(
         path: path.to_path_buf(),
         why,
     };
-    let p = tmp.join("world_model.safetensors");
+    let p = tmp.join(WORLD_MODEL_FILE);
     save_weights(s.world_model, &p)?;
     if let Some(ms) = std::env::var("OCTORM_TEST_CHECKPOINT_PAUSE_MS")
         .ok()
@@ -231,7 +231,7 @@ fn write_checkpoint(
         // Test hook: hold a half-written checkpoint long enough for a test to kill the process.
         std::thread::sleep(std::time::Duration::from_millis(ms));
     }
-    let p = tmp.join("agent.safetensors");
+    let p = tmp.join(AGENT_FILE);
     save_weights(s.agent, &p)?;
     let p = tmp.join("world_model_optim.bpk");
     s.world_model_optim
@@ -432,8 +432,12 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
     Ok(meta)
 }
 
+/// The world model's weights in a checkpoint directory.
+pub const WORLD_MODEL_FILE: &str = "world_model.safetensors";
+/// The agent's weights (actor, critic, slow critic) in a checkpoint directory.
+pub const AGENT_FILE: &str = "agent.safetensors";
 /// The files that playing a checkpoint's policy reads (`octorm eval`).
-pub const POLICY_FILES: [&str; 2] = ["world_model.safetensors", "agent.safetensors"];
+pub const POLICY_FILES: [&str; 2] = [WORLD_MODEL_FILE, AGENT_FILE];
 
 /// [`load_meta`] for a reader of [`POLICY_FILES`] only: the optimisers, the replay and the
 /// session are neither checked nor needed, so a copy of a checkpoint without them (most of its

@@ -513,14 +513,14 @@ fn resume_from(
         );
     }
     let mut wm = m.world_model.init(&device);
-    checkpoint::load_weights(&mut wm, &ckpt.join("world_model.safetensors"))?;
+    checkpoint::load_weights(&mut wm, &ckpt.join(checkpoint::WORLD_MODEL_FILE))?;
     let mut wm_optim = WorldModelOptimizer::new(&m.world_model);
     wm_optim.set_optimizer(checkpoint::load_optimizer(
         wm_optim.optimizer().clone(),
         &ckpt.join("world_model_optim.bpk"),
     )?);
     let mut agent = Agent::new(m.agent.clone(), &device);
-    checkpoint::load_weights(&mut agent.nets, &ckpt.join("agent.safetensors"))?;
+    checkpoint::load_weights(&mut agent.nets, &ckpt.join(checkpoint::AGENT_FILE))?;
     agent.optim.set_optimizer(checkpoint::load_optimizer(
         agent.optim.optimizer().clone(),
         &ckpt.join("agent_optim.bpk"),
