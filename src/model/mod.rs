@@ -32,6 +32,7 @@ pub mod heads;
 pub mod latent;
 pub mod layers;
 pub mod losses;
+pub mod norm_act;
 pub mod object_vae;
 pub mod optim;
 pub mod param_ids;

@@ -4,11 +4,11 @@
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor};
 
 use super::error::ModelError;
 use super::latent::unimix_log_probs;
+use super::norm_act::batch_norm_silu;
 
 /// Sizes of the visual VAE.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,7 +170,7 @@ impl VisualVae {
         );
         let mut x = frames.reshape([b * t, c, h, w]);
         for (conv, norm) in self.encoder_convs.iter().zip(&self.encoder_norms) {
-            x = silu(norm.forward(super::conv::conv2d(conv, x)));
+            x = batch_norm_silu(norm, super::conv::conv2d(conv, x));
         }
         let flat = self.last_channels * self.final_width * self.final_width;
         let logits = self.posterior_logits.forward(x.reshape([b * t, flat]));
@@ -192,9 +192,9 @@ impl VisualVae {
             .decoder_in
             .forward(latents)
             .reshape([b * t, self.last_channels, fw, fw]);
-        let mut x = silu(self.decoder_in_norm.forward(x));
+        let mut x = batch_norm_silu(&self.decoder_in_norm, x);
         for (conv, norm) in self.decoder_convs.iter().zip(&self.decoder_norms) {
-            x = silu(norm.forward(super::conv::conv_transpose2d(conv, x)));
+            x = batch_norm_silu(norm, super::conv::conv_transpose2d(conv, x));
         }
         let s = self.image_size;
         super::conv::conv_transpose2d(&self.decoder_out, x).reshape([b, t, self.channels, s, s])
