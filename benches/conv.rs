@@ -68,15 +68,13 @@ fn main() {
             let _ = layer.forward(x.clone()).sum().into_scalar::<f32>();
         });
         let gemm_fwd = time(repeats, || {
-            let _ = conv::conv2d_gemm(&layer, x.clone())
-                .sum()
-                .into_scalar::<f32>();
+            let _ = conv::conv2d(&layer, x.clone()).sum().into_scalar::<f32>();
         });
         let burn = time(repeats, || {
             let _ = layer.forward(x.clone()).sum().backward();
         });
         let gemm = time(repeats, || {
-            let _ = conv::conv2d_gemm(&layer, x.clone()).sum().backward();
+            let _ = conv::conv2d(&layer, x.clone()).sum().backward();
         });
         total_burn += burn;
         total_gemm += gemm;
@@ -107,7 +105,7 @@ fn main() {
             let _ = layer.forward(x.clone()).sum().into_scalar::<f32>();
         });
         let gemm_fwd = time(repeats, || {
-            let _ = conv::conv_transpose2d_gemm(&layer, x.clone())
+            let _ = conv::conv_transpose2d(&layer, x.clone())
                 .sum()
                 .into_scalar::<f32>();
         });
@@ -115,9 +113,7 @@ fn main() {
             let _ = layer.forward(x.clone()).sum().backward();
         });
         let gemm = time(repeats, || {
-            let _ = conv::conv_transpose2d_gemm(&layer, x.clone())
-                .sum()
-                .backward();
+            let _ = conv::conv_transpose2d(&layer, x.clone()).sum().backward();
         });
         total_burn += burn;
         total_gemm += gemm;

@@ -7,25 +7,26 @@
 //! transposed convolution. At the visual VAE's shapes that made a world-model step several
 //! times slower than PyTorch on the CPU.
 //!
-//! Here the two gradients are each one gemm per chunk of frames, with the same `im2col` layout
-//! for both directions (`[c_in * k * k, pixels]`, one row per kernel tap):
+//! Here the forward pass and the two gradients are each one gemm per chunk of frames, with the
+//! same `im2col` layout for all three (`[c_in * k * k, pixels]`, one row per kernel tap):
 //!
+//! - forward: `Y [c_out, pixels] = W [c_out, c_in k k] · im2col(X)`;
 //! - weight gradient: `dW [c_out, c_in k k] += dY [c_out, pixels] · im2col(X)ᵀ`;
 //! - input gradient: `cols = Wᵀ [c_in k k, c_out] · dY [c_out, pixels]`, then `col2im` adds
 //!   each tap back onto the input pixel it read.
 //!
 //! A transposed convolution is the same three operations with the roles exchanged: its forward
-//! pass is the input gradient above, its input gradient is flex's (fast) convolution forward,
-//! and its weight gradient is the weight gradient above with input and output swapped.
+//! pass is the input gradient above, its input gradient is the convolution forward, and its
+//! weight gradient is the weight gradient above with input and output swapped.
 //!
 //! [`conv2d`] and [`conv_transpose2d`] take burn's own modules, so parameters, initialisation
 //! and checkpoints are unchanged; other backends, other dtypes and shapes outside these
 //! kernels (dilation, groups, asymmetric padding, output padding) run burn's own forward.
 //!
-//! Measured (`cargo bench --bench conv`), burn's fallback backward turned out not to be the slow
-//! path its structure suggests: at the VAE's wide layers it runs at the same ~23 GFLOP/s as
-//! these gemms, about a third of what the gemm crate reaches on one large product here (69
-//! GFLOP/s). Only the 3-channel (image) layers gain, so only they take these kernels.
+//! Why chunks of frames: flex's forward runs one product per frame, which at the VAE's late
+//! layers (4 x 4 and 8 x 8 outputs) is 16 or 64 columns against a weight packed anew each
+//! time. Measured (`cargo bench --bench conv -- 512 2`, 512 frames, forward + backward of the
+//! eight VAE layers, 2-core EPYC): 3.4 s here against burn's 5.9 s, 1.1x to 3.5x per layer.
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -33,7 +34,6 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::{ConvOptions, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::PaddingConfig2d;
@@ -87,12 +87,7 @@ impl GemmConv for Flex {
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self> {
-        Flex::conv2d(
-            x,
-            weight,
-            None,
-            ConvOptions::new([stride; 2], [padding; 2], [1, 1], 1),
-        )
+        forward(&x, &weight, stride, padding)
     }
 
     fn gemm_conv_transpose2d(
@@ -329,32 +324,12 @@ impl<B: Backend> Backward<B, 2> for SecondOrder {
     }
 }
 
-/// Layers whose narrower side has at most this many channels (the VAE's image-facing first and
-/// last layers) take the gemm kernels in [`conv2d`] and [`conv_transpose2d`]: measured here
-/// (`cargo bench --bench conv`, 512 frames, 2-core Xeon) they are 1.8x faster than burn's
-/// fallback there, and level with it (0.9-1.1x) or slower on the other layers, where burn's
-/// path stays.
-pub const GEMM_MAX_NARROW_CHANNELS: usize = 3;
-
-/// `conv.forward(x)`; narrow layers (see [`GEMM_MAX_NARROW_CHANNELS`]) with the gemm backward.
-///
-/// # Shapes
-/// - `x`: `[batch, channels_in, height, width]`
-/// - output: `[batch, channels_out, out_height, out_width]`, as [`Conv2d::forward`]
-pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let [c_out, c_in, _, _] = conv.weight.dims();
-    if c_in.min(c_out) > GEMM_MAX_NARROW_CHANNELS {
-        return conv.forward(x);
-    }
-    conv2d_gemm(conv, x)
-}
-
 /// `conv.forward(x)` with the gemm backward wherever the module, device and dtype allow.
 ///
 /// # Shapes
 /// - `x`: `[batch, channels_in, height, width]`
 /// - output: `[batch, channels_out, out_height, out_width]`, as [`Conv2d::forward`]
-pub fn conv2d_gemm(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let Some(padding) = supported_conv(conv, &x) else {
         return conv.forward(x);
     };
@@ -367,26 +342,13 @@ pub fn conv2d_gemm(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     with_bias(y, conv.bias.as_ref())
 }
 
-/// `deconv.forward(x)`; narrow layers (see [`GEMM_MAX_NARROW_CHANNELS`]) by the gemm kernels.
-///
-/// # Shapes
-/// - `x`: `[batch, channels_in, height, width]`
-/// - output: `[batch, channels_out, out_height, out_width]`, as [`ConvTranspose2d::forward`]
-pub fn conv_transpose2d(deconv: &ConvTranspose2d, x: Tensor<4>) -> Tensor<4> {
-    let [c_in, c_out, _, _] = deconv.weight.dims();
-    if c_in.min(c_out) > GEMM_MAX_NARROW_CHANNELS {
-        return deconv.forward(x);
-    }
-    conv_transpose2d_gemm(deconv, x)
-}
-
 /// `deconv.forward(x)` computed by the gemm kernels wherever the module, device and dtype
 /// allow.
 ///
 /// # Shapes
 /// - `x`: `[batch, channels_in, height, width]`
 /// - output: `[batch, channels_out, out_height, out_width]`, as [`ConvTranspose2d::forward`]
-pub fn conv_transpose2d_gemm(deconv: &ConvTranspose2d, x: Tensor<4>) -> Tensor<4> {
+pub fn conv_transpose2d(deconv: &ConvTranspose2d, x: Tensor<4>) -> Tensor<4> {
     let Some(padding) = supported_deconv(deconv, &x) else {
         return deconv.forward(x);
     };
@@ -505,6 +467,20 @@ impl Geometry {
     }
 }
 
+/// The output columns `ow` whose tap `kw` reads inside the row (`0 <= ow s + kw - p < w`), as
+/// a range, so the copies below need no per-element bounds test.
+fn valid_columns(g: &Geometry, kw: usize) -> std::ops::Range<usize> {
+    // ow s + kw >= p  <=>  ow >= ceil((p - kw) / s)
+    let lo = g.p.saturating_sub(kw).div_ceil(g.s);
+    // ow s + kw - p <= w - 1  <=>  ow <= (w - 1 + p - kw) / s
+    let hi = if g.w + g.p > kw {
+        ((g.w - 1 + g.p - kw) / g.s + 1).min(g.wo)
+    } else {
+        0
+    };
+    lo.min(hi)..hi
+}
+
 /// `cols[tap, f * pixels + pixel]` for frames `x` (`[frames, c_in, h, w]`): the input value each
 /// kernel tap reads for each output pixel (0 in the padding).
 fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
@@ -515,23 +491,23 @@ fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
             for kw in 0..g.k {
                 let tap = (c * g.k + kh) * g.k + kw;
                 let row = &mut cols[tap * row_len..(tap + 1) * row_len];
+                let valid = valid_columns(g, kw);
                 for f in 0..frames {
                     let plane = &x[(f * g.c_in + c) * hw..(f * g.c_in + c + 1) * hw];
                     for oh in 0..g.ho {
                         let dst = &mut row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
                         let ih = (oh * g.s + kh) as isize - g.p as isize;
-                        if ih < 0 || ih >= g.h as isize {
+                        if ih < 0 || ih >= g.h as isize || valid.is_empty() {
                             dst.fill(0.0);
                             continue;
                         }
-                        let src = &plane[ih as usize * g.w..(ih as usize + 1) * g.w];
-                        for (ow, d) in dst.iter_mut().enumerate() {
-                            let iw = (ow * g.s + kw) as isize - g.p as isize;
-                            *d = if iw >= 0 && iw < g.w as isize {
-                                src[iw as usize]
-                            } else {
-                                0.0
-                            };
+                        dst[..valid.start].fill(0.0);
+                        dst[valid.end..].fill(0.0);
+                        // Column iw = ow s + kw - p of input row ih, for ow in `valid`.
+                        let first = ih as usize * g.w + valid.start * g.s + kw - g.p;
+                        let src = plane[first..].iter().step_by(g.s);
+                        for (d, &v) in dst[valid.clone()].iter_mut().zip(src) {
+                            *d = v;
                         }
                     }
                 }
@@ -549,6 +525,10 @@ fn col2im(g: &Geometry, cols: &[f32], frames: usize, dx: &mut [f32]) {
             for kw in 0..g.k {
                 let tap = (c * g.k + kh) * g.k + kw;
                 let row = &cols[tap * row_len..(tap + 1) * row_len];
+                let valid = valid_columns(g, kw);
+                if valid.is_empty() {
+                    continue;
+                }
                 for f in 0..frames {
                     let plane = &mut dx[(f * g.c_in + c) * hw..(f * g.c_in + c + 1) * hw];
                     for oh in 0..g.ho {
@@ -557,12 +537,10 @@ fn col2im(g: &Geometry, cols: &[f32], frames: usize, dx: &mut [f32]) {
                             continue;
                         }
                         let src = &row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
-                        let dst = &mut plane[ih as usize * g.w..(ih as usize + 1) * g.w];
-                        for (ow, v) in src.iter().enumerate() {
-                            let iw = (ow * g.s + kw) as isize - g.p as isize;
-                            if iw >= 0 && iw < g.w as isize {
-                                dst[iw as usize] += v;
-                            }
+                        let first = ih as usize * g.w + valid.start * g.s + kw - g.p;
+                        let dst = plane[first..].iter_mut().step_by(g.s);
+                        for (d, &v) in dst.zip(&src[valid.clone()]) {
+                            *d += v;
                         }
                     }
                 }
@@ -577,6 +555,16 @@ fn gather_channels(dy: &[f32], frames: usize, c_out: usize, px: usize, out: &mut
         for c in 0..c_out {
             let src = &dy[(f * c_out + c) * px..(f * c_out + c + 1) * px];
             out[c * frames * px + f * px..c * frames * px + (f + 1) * px].copy_from_slice(src);
+        }
+    }
+}
+
+/// The inverse of [`gather_channels`]: `[c_out, frames * pixels]` to `[frames, c_out, pixels]`.
+fn scatter_channels(y: &[f32], frames: usize, c_out: usize, px: usize, out: &mut [f32]) {
+    for f in 0..frames {
+        for c in 0..c_out {
+            out[(f * c_out + c) * px..(f * c_out + c + 1) * px]
+                .copy_from_slice(&y[c * frames * px + f * px..c * frames * px + (f + 1) * px]);
         }
     }
 }
@@ -625,6 +613,47 @@ fn gemm_rm(
             gemm::Parallelism::None,
         );
     }
+}
+
+/// The convolution: per chunk of frames `Y [c_out, n] = W [c_out, taps] · im2col(X) [taps, n]`,
+/// scattered back to `[frames, c_out, pixels]`. flex's own forward runs one small product per
+/// frame (at the VAE's 4 x 4 and 8 x 8 outputs, 16 or 64 columns against a weight packed
+/// anew each time); a chunk gives every product about [`CHUNK_PIXELS`] columns.
+fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -> FlexTensor {
+    let [b, c_in, h, w] = dims4(x);
+    let [c_out, wc, k, _] = dims4(weight);
+    assert_eq!(wc, c_in, "the input has {c_in} channels, the weight {wc}");
+    let ho = (h + 2 * padding - k) / stride + 1;
+    let wo = (w + 2 * padding - k) / stride + 1;
+    let g = Geometry {
+        c_in,
+        h,
+        w,
+        ho,
+        wo,
+        k,
+        s: stride,
+        p: padding,
+    };
+    let (x, weight) = (f32_data(x), f32_data(weight));
+    let (xs, wt): (&[f32], &[f32]) = (x.storage(), weight.storage());
+    let fpc = g.frames_per_chunk(b);
+    let (taps, px) = (g.taps(), g.out_pixels());
+    let mut y = vec![0f32; b * c_out * px];
+    y.par_chunks_mut(fpc * c_out * px)
+        .zip(xs.par_chunks(fpc * c_in * h * w))
+        .for_each_init(
+            || (vec![0f32; taps * fpc * px], vec![0f32; c_out * fpc * px]),
+            |(cols, out), (y, x)| {
+                let frames = y.len() / (c_out * px);
+                let n = frames * px;
+                im2col(&g, x, frames, cols);
+                // Y [c_out, n] = W [c_out, taps] · cols [taps, n]
+                gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
+                scatter_channels(&out[..c_out * n], frames, c_out, px, y);
+            },
+        );
+    FlexTensor::from_data(TensorData::new(y, [b, c_out, ho, wo]))
 }
 
 fn input_grad(
@@ -840,7 +869,7 @@ mod tests {
                 supported_conv(&conv, &x).is_some(),
                 "case {i} must take the gemm path"
             );
-            let (ours, theirs) = (conv2d_gemm(&conv, x.clone()), conv.forward(x.clone()));
+            let (ours, theirs) = (conv2d(&conv, x.clone()), conv.forward(x.clone()));
             assert_same(
                 &x,
                 ours,
@@ -867,7 +896,7 @@ mod tests {
                 "case {i} must take the gemm path"
             );
             let (ours, theirs) = (
-                conv_transpose2d_gemm(&deconv, x.clone()),
+                conv_transpose2d(&deconv, x.clone()),
                 deconv.forward(x.clone()),
             );
             let what = format!("transposed conv case {i}");
@@ -894,9 +923,9 @@ mod tests {
             .with_padding([1, 1])
             .init(&device);
         let x = Tensor::<4>::random([2, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
-        let y = conv2d_gemm(&conv, x.clone());
+        let y = conv2d(&conv, x.clone());
         assert!(rel_err(y.clone(), conv.forward(x)) < 1e-5);
-        assert!(rel_err(conv_transpose2d_gemm(&deconv, y.clone()), deconv.forward(y)) < 1e-5);
+        assert!(rel_err(conv_transpose2d(&deconv, y.clone()), deconv.forward(y)) < 1e-5);
     }
 
     #[test]
