@@ -83,12 +83,7 @@ impl FusedBatchNormSilu for Flex {
             .collect();
         let (mean, variance): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         let y = shape.apply(xs, &gamma, &beta, &mean, &variance, epsilon);
-        let c = shape.channels;
-        (
-            FlexTensor::from_data(TensorData::new(y, x.shape().to_vec())),
-            FlexTensor::from_data(TensorData::new(mean, [c])),
-            FlexTensor::from_data(TensorData::new(variance, [c])),
-        )
+        with_channel_pair(y, &x, mean, variance)
     }
 
     fn batch_norm_silu_train_backward(
@@ -156,12 +151,7 @@ impl FusedBatchNormSilu for Flex {
             })
             .collect();
         let (dgamma, dbeta): (Vec<f32>, Vec<f32>) = sums.into_iter().unzip();
-        let c = shape.channels;
-        (
-            FlexTensor::from_data(TensorData::new(dx, x.shape().to_vec())),
-            FlexTensor::from_data(TensorData::new(dgamma, [c])),
-            FlexTensor::from_data(TensorData::new(dbeta, [c])),
-        )
+        with_channel_pair(dx, &x, dgamma, dbeta)
     }
 
     fn batch_norm_silu_eval(
@@ -347,6 +337,21 @@ pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
 fn f32_data(t: &FlexTensor) -> FlexTensor {
     assert_eq!(t.dtype(), DType::F32, "the fused batch norm is f32");
     t.to_contiguous()
+}
+
+/// A tensor shaped like `like` and two `[channels]` vectors, as the kernels return them.
+fn with_channel_pair(
+    values: Vec<f32>,
+    like: &FlexTensor,
+    a: Vec<f32>,
+    b: Vec<f32>,
+) -> (FlexTensor, FlexTensor, FlexTensor) {
+    let c = a.len();
+    (
+        FlexTensor::from_data(TensorData::new(values, like.shape().to_vec())),
+        FlexTensor::from_data(TensorData::new(a, [c])),
+        FlexTensor::from_data(TensorData::new(b, [c])),
+    )
 }
 
 fn channel_values(t: &FlexTensor) -> Vec<f32> {
