@@ -1,5 +1,5 @@
 //! Forward + backward of the visual VAE's convolutions: burn's modules against the gemm
-//! kernels in `octorm::model::conv` (burn's forward, gemm gradients), layer by layer at a
+//! kernels in `octorm::model::conv` (forward and gradients by gemm), layer by layer at a
 //! world-model batch of frames.
 //!
 //! `cargo bench --bench conv [-- FRAMES [REPEATS [STEM]]]` (default 512 frames, the reference's

@@ -26,7 +26,7 @@
 //! Why chunks of frames: flex's forward runs one product per frame, which at the VAE's late
 //! layers (4 x 4 and 8 x 8 outputs) is 16 or 64 columns against a weight packed anew each
 //! time. Measured (`cargo bench --bench conv -- 512 2`, 512 frames, forward + backward of the
-//! eight VAE layers, 2-core EPYC): 3.4 s here against burn's 5.9 s, 1.1x to 3.5x per layer.
+//! eight VAE layers, 2-core EPYC): 2.3 s here against burn's 4.2 s, 1.3x to 4.0x per layer.
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -370,7 +370,7 @@ fn with_bias(y: Tensor<4>, bias: Option<&burn::module::Param<Tensor<1>>>) -> Ten
 }
 
 /// The kernels run on flex (with or without autodiff) in f32.
-fn on_flex_f32(x: &Tensor<4>) -> bool {
+pub(crate) fn on_flex_f32<const D: usize>(x: &Tensor<D>) -> bool {
     let device = x.device();
     x.dtype() == DType::F32 && (device == Device::flex() || device == Device::flex().autodiff())
 }
@@ -456,6 +456,27 @@ struct Geometry {
 }
 
 impl Geometry {
+    /// A `k x k` kernel at `stride` and `padding` reading `c_in` channels of `[h, w]` into
+    /// `[ho, wo]` outputs.
+    fn new(
+        c_in: usize,
+        [h, w]: [usize; 2],
+        [ho, wo]: [usize; 2],
+        k: usize,
+        stride: usize,
+        padding: usize,
+    ) -> Self {
+        Self {
+            c_in,
+            h,
+            w,
+            ho,
+            wo,
+            k,
+            s: stride,
+            p: padding,
+        }
+    }
     fn taps(&self) -> usize {
         self.c_in * self.k * self.k
     }
@@ -615,26 +636,16 @@ fn gemm_rm(
     }
 }
 
-/// The convolution: per chunk of frames `Y [c_out, n] = W [c_out, taps] · im2col(X) [taps, n]`,
-/// scattered back to `[frames, c_out, pixels]`. flex's own forward runs one small product per
-/// frame (at the VAE's 4 x 4 and 8 x 8 outputs, 16 or 64 columns against a weight packed
-/// anew each time); a chunk gives every product about [`CHUNK_PIXELS`] columns.
+/// The convolution: per chunk of frames (about [`CHUNK_PIXELS`] columns, see the module doc)
+/// `Y [c_out, n] = W [c_out, taps] · im2col(X) [taps, n]`, scattered back to
+/// `[frames, c_out, pixels]`.
 fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -> FlexTensor {
     let [b, c_in, h, w] = dims4(x);
     let [c_out, wc, k, _] = dims4(weight);
     assert_eq!(wc, c_in, "the input has {c_in} channels, the weight {wc}");
     let ho = (h + 2 * padding - k) / stride + 1;
     let wo = (w + 2 * padding - k) / stride + 1;
-    let g = Geometry {
-        c_in,
-        h,
-        w,
-        ho,
-        wo,
-        k,
-        s: stride,
-        p: padding,
-    };
+    let g = Geometry::new(c_in, [h, w], [ho, wo], k, stride, padding);
     let (x, weight) = (f32_data(x), f32_data(weight));
     let (xs, wt): (&[f32], &[f32]) = (x.storage(), weight.storage());
     let fpc = g.frames_per_chunk(b);
@@ -670,16 +681,7 @@ fn input_grad(
         gc, c_out,
         "the output gradient has {gc} channels, the weight {c_out}"
     );
-    let g = Geometry {
-        c_in,
-        h: height,
-        w: width,
-        ho,
-        wo,
-        k,
-        s: stride,
-        p: padding,
-    };
+    let g = Geometry::new(c_in, [height, width], [ho, wo], k, stride, padding);
     let (weight, grad) = (f32_data(weight), f32_data(grad));
     let (wt, dy): (&[f32], &[f32]) = (weight.storage(), grad.storage());
     let mut dx = vec![0f32; b * c_in * height * width];
@@ -711,16 +713,7 @@ fn weight_grad(
     let [b, c_in, h, w] = dims4(x);
     let [gb, c_out, ho, wo] = dims4(grad);
     assert_eq!(gb, b, "input and output gradient hold different batches");
-    let g = Geometry {
-        c_in,
-        h,
-        w,
-        ho,
-        wo,
-        k,
-        s: stride,
-        p: padding,
-    };
+    let g = Geometry::new(c_in, [h, w], [ho, wo], k, stride, padding);
     let (x, grad) = (f32_data(x), f32_data(grad));
     let (xs, dy): (&[f32], &[f32]) = (x.storage(), grad.storage());
     let fpc = g.frames_per_chunk(b);

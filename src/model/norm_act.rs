@@ -15,9 +15,10 @@
 //! [`batch_norm_silu`] takes burn's own [`BatchNorm`] module (parameters, running statistics
 //! and checkpoints are unchanged) and follows its forward exactly: training statistics with
 //! the biased variance where the device is autodiff and the layer trains, the running
-//! statistics otherwise, and the same momentum update. Other backends and dtypes run burn's
-//! `silu(norm.forward(x))`.
+//! statistics otherwise, and the same momentum update. Other backends and dtypes, and inference
+//! statistics on an autodiff device (a frozen layer), run burn's `silu(norm.forward(x))`.
 
+use super::conv::on_flex_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -30,7 +31,7 @@ use burn::backend::{
 };
 use burn::nn::BatchNorm;
 use burn::tensor::activation::silu;
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 
 /// `silu(batch_norm(x))` for `[batch, channels, height, width]` activations.
@@ -110,9 +111,9 @@ impl FusedBatchNormSilu for Flex {
         let sums: Vec<(f32, f32)> = (0..shape.channels)
             .into_par_iter()
             .map(|c| {
-                let rstd = 1.0 / (variance[c] as f64 + epsilon).sqrt();
-                let (scale, shift) = affine(gamma[c], beta[c], mean[c], rstd);
-                let (m, rstd32) = (mean[c], rstd as f32);
+                let (scale, shift, rstd32) =
+                    affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
+                let m = mean[c];
                 // Pass 1: the gradient at the norm's output (into dx) and its two sums.
                 let (mut sum_dz, mut sum_dz_xhat) = (0f64, 0f64);
                 for range in shape.plane_ranges(c) {
@@ -267,15 +268,10 @@ impl<B: Backend + FusedBatchNormSilu, C: CheckpointStrategy> FusedBatchNormSilu 
         variance: FloatTensor<Self>,
         epsilon: f64,
     ) -> FloatTensor<Self> {
-        // Reached only with inputs that track no gradient (see `batch_norm_silu`).
-        Self::from_inner(B::batch_norm_silu_eval(
-            x.into_primitive(),
-            gamma.into_primitive(),
-            beta.into_primitive(),
-            mean.into_primitive(),
-            variance.into_primitive(),
-            epsilon,
-        ))
+        let _ = (x, gamma, beta, mean, variance, epsilon);
+        // `batch_norm_silu` takes burn's ops there: this kernel has no backward, and wrapping
+        // its result untracked would cut the gradient silently.
+        panic!("the fused inference batch norm does not run on an autodiff device");
     }
 }
 
@@ -287,8 +283,7 @@ impl<B: Backend + FusedBatchNormSilu, C: CheckpointStrategy> FusedBatchNormSilu 
 pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     let device = x.device();
     let [_, channels, _, _] = x.dims();
-    let on_flex = device == Device::flex() || device == Device::flex().autodiff();
-    if !on_flex || x.dtype() != DType::F32 || channels != norm.gamma.dims()[0] {
+    if !on_flex_f32(&x) || channels != norm.gamma.dims()[0] {
         return silu(norm.forward(x));
     }
     let train = device.is_autodiff() && norm.training.is_enabled();
@@ -318,9 +313,10 @@ pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
         update(&norm.running_var, variance);
         return Tensor::<4>::from_dispatch(y);
     }
-    if device.is_autodiff() && (x.is_require_grad() || norm.gamma.is_require_grad()) {
-        // Inference statistics under a graph (a frozen layer being trained through): burn's
-        // ops carry the gradient.
+    if device.is_autodiff() {
+        // Inference statistics on the training device (a frozen layer): whether a gradient
+        // flows through cannot be read off the input (`is_require_grad` is false for tracked
+        // intermediates), so burn's ops carry it. octorm's layers never freeze.
         return silu(norm.forward(x));
     }
     let stats = |s: &burn::module::RunningState<Tensor<1>>| s.value().to_device(&device);
@@ -358,10 +354,16 @@ fn channel_values(t: &FlexTensor) -> Vec<f32> {
     f32_data(t).storage::<f32>().to_vec()
 }
 
-/// `silu(z)` with `z = scale x + shift`: the norm and its affine folded into one product.
-fn affine(gamma: f32, beta: f32, mean: f32, rstd: f64) -> (f32, f32) {
+/// `(scale, shift, 1 / sqrt(var + ε))` of one channel, with `γ x̂ + β = scale x + shift`: the
+/// norm and its affine folded into one product.
+fn affine(gamma: f32, beta: f32, mean: f32, variance: f32, epsilon: f64) -> (f32, f32, f32) {
+    let rstd = 1.0 / (variance as f64 + epsilon).sqrt();
     let scale = gamma as f64 * rstd;
-    (scale as f32, (beta as f64 - mean as f64 * scale) as f32)
+    (
+        scale as f32,
+        (beta as f64 - mean as f64 * scale) as f32,
+        rstd as f32,
+    )
 }
 
 #[inline(always)]
@@ -529,8 +531,7 @@ impl Planes {
         let mut y = vec![0f32; xs.len()];
         let out = SendPtr(y.as_mut_ptr());
         (0..self.channels).into_par_iter().for_each(|c| {
-            let rstd = 1.0 / (variance[c] as f64 + epsilon).sqrt();
-            let (scale, shift) = affine(gamma[c], beta[c], mean[c], rstd);
+            let (scale, shift, _) = affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
             for range in self.plane_ranges(c) {
                 // SAFETY: each channel's planes are disjoint and inside `y`.
                 let dst = unsafe { out.slice(range.clone()) };
@@ -549,7 +550,7 @@ mod tests {
     use super::*;
     use burn::module::Module;
     use burn::nn::BatchNormConfig;
-    use burn::tensor::Distribution;
+    use burn::tensor::{Device, Distribution};
 
     fn rel_err<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
         let scale = b.clone().abs().max().into_scalar::<f32>().max(1e-6);
@@ -667,5 +668,18 @@ mod tests {
         let x = Tensor::<4>::random([4, 6, 3, 3], Distribution::Default, &device);
         let err = rel_err(batch_norm_silu(&frozen, x.clone()), silu(frozen.forward(x)));
         assert!(err < 1e-5, "frozen: {err}");
+        // Trained through: the gradient reaches what feeds the frozen layer.
+        let leaf = Tensor::<4>::random([4, 6, 3, 3], Distribution::Default, &device).require_grad();
+        let grads = batch_norm_silu(&frozen, leaf.clone().mul_scalar(2.0))
+            .sum()
+            .backward();
+        let want = silu(frozen.forward(leaf.clone().mul_scalar(2.0)))
+            .sum()
+            .backward();
+        let err = rel_err(
+            leaf.grad(&grads).expect("a gradient"),
+            leaf.grad(&want).unwrap(),
+        );
+        assert!(err < 1e-5, "frozen, trained through: {err}");
     }
 }
