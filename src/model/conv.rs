@@ -502,10 +502,72 @@ fn valid_columns(g: &Geometry, kw: usize) -> std::ops::Range<usize> {
     lo.min(hi)..hi
 }
 
-/// `cols[tap, f * pixels + pixel]` for frames `x` (`[frames, c_in, h, w]`): the input value each
-/// kernel tap reads for each output pixel (0 in the padding).
-fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
-    let (hw, px) = (g.h * g.w, g.out_pixels());
+/// Length of one column phase of an input row: every `s`-th column from the phase on.
+fn phase_len(g: &Geometry) -> usize {
+    g.w.div_ceil(g.s)
+}
+
+/// Where tap `kw` reads, as `(phase, shift)`: output column `ow` reads input column
+/// `ow s + kw - p`, which is element `ow + shift` of that row's `phase` (see [`split_phases`]).
+fn tap_phase(g: &Geometry, kw: usize) -> (usize, isize) {
+    let offset = kw as isize - g.p as isize;
+    let s = g.s as isize;
+    (offset.rem_euclid(s) as usize, offset.div_euclid(s))
+}
+
+/// Each input row of `x` (`[frames, c_in, h, w]`) split into its `s` column phases,
+/// `split[(row s + phase) wp + j] = x[row w + j s + phase]` (`wp` = [`phase_len`]), so that every
+/// tap of a strided kernel reads a contiguous run: [`im2col`] and [`col2im`] become copies and
+/// adds of whole runs, which vectorise, where a stride-2 gather did not. Unused tail elements
+/// of a short phase are left as they are (never read).
+fn split_phases(g: &Geometry, x: &[f32], split: &mut [f32]) {
+    let (s, wp) = (g.s, phase_len(g));
+    for (row, src) in x.chunks_exact(g.w).enumerate() {
+        let dst = &mut split[row * s * wp..(row + 1) * s * wp];
+        if s == 2 {
+            let (even, odd) = dst.split_at_mut(wp);
+            for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(src.chunks_exact(2)) {
+                *e = pair[0];
+                *o = pair[1];
+            }
+            if g.w % 2 == 1 {
+                even[wp - 1] = src[g.w - 1];
+            }
+        } else {
+            for (iw, &v) in src.iter().enumerate() {
+                dst[(iw % s) * wp + iw / s] = v;
+            }
+        }
+    }
+}
+
+/// The inverse of [`split_phases`]: the phases of each row interleaved back into `x`.
+fn merge_phases(g: &Geometry, split: &[f32], x: &mut [f32]) {
+    let (s, wp) = (g.s, phase_len(g));
+    for (row, dst) in x.chunks_exact_mut(g.w).enumerate() {
+        let src = &split[row * s * wp..(row + 1) * s * wp];
+        if s == 2 {
+            let (even, odd) = src.split_at(wp);
+            for ((e, o), pair) in even.iter().zip(odd).zip(dst.chunks_exact_mut(2)) {
+                pair[0] = *e;
+                pair[1] = *o;
+            }
+            if g.w % 2 == 1 {
+                dst[g.w - 1] = even[wp - 1];
+            }
+        } else {
+            for (iw, v) in dst.iter_mut().enumerate() {
+                *v = src[(iw % s) * wp + iw / s];
+            }
+        }
+    }
+}
+
+/// `cols[tap, f * pixels + pixel]` for frames whose rows [`split_phases`] split (`split`, or
+/// the frames themselves at stride 1): the input value each kernel tap reads for each output
+/// pixel (0 in the padding).
+fn im2col(g: &Geometry, split: &[f32], frames: usize, cols: &mut [f32]) {
+    let (row_in, px) = (g.s * phase_len(g), g.out_pixels());
     let row_len = frames * px;
     for c in 0..g.c_in {
         for kh in 0..g.k {
@@ -513,8 +575,10 @@ fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
                 let tap = (c * g.k + kh) * g.k + kw;
                 let row = &mut cols[tap * row_len..(tap + 1) * row_len];
                 let valid = valid_columns(g, kw);
+                let (phase, shift) = tap_phase(g, kw);
+                let first = (valid.start as isize + shift).max(0) as usize;
                 for f in 0..frames {
-                    let plane = &x[(f * g.c_in + c) * hw..(f * g.c_in + c + 1) * hw];
+                    let plane = (f * g.c_in + c) * g.h;
                     for oh in 0..g.ho {
                         let dst = &mut row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
                         let ih = (oh * g.s + kh) as isize - g.p as isize;
@@ -524,12 +588,8 @@ fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
                         }
                         dst[..valid.start].fill(0.0);
                         dst[valid.end..].fill(0.0);
-                        // Column iw = ow s + kw - p of input row ih, for ow in `valid`.
-                        let first = ih as usize * g.w + valid.start * g.s + kw - g.p;
-                        let src = plane[first..].iter().step_by(g.s);
-                        for (d, &v) in dst[valid.clone()].iter_mut().zip(src) {
-                            *d = v;
-                        }
+                        let src = (plane + ih as usize) * row_in + phase * phase_len(g) + first;
+                        dst[valid.clone()].copy_from_slice(&split[src..src + valid.len()]);
                     }
                 }
             }
@@ -537,9 +597,10 @@ fn im2col(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32]) {
     }
 }
 
-/// Adds each tap of `cols` (laid out as [`im2col`] writes it) onto the input pixel it reads.
-fn col2im(g: &Geometry, cols: &[f32], frames: usize, dx: &mut [f32]) {
-    let (hw, px) = (g.h * g.w, g.out_pixels());
+/// Adds each tap of `cols` (laid out as [`im2col`] writes it) onto the input pixel it reads,
+/// in phase-split rows (`split`, zeroed by the caller; [`merge_phases`] turns it into frames).
+fn col2im(g: &Geometry, cols: &[f32], frames: usize, split: &mut [f32]) {
+    let (row_in, px) = (g.s * phase_len(g), g.out_pixels());
     let row_len = frames * px;
     for c in 0..g.c_in {
         for kh in 0..g.k {
@@ -550,17 +611,21 @@ fn col2im(g: &Geometry, cols: &[f32], frames: usize, dx: &mut [f32]) {
                 if valid.is_empty() {
                     continue;
                 }
+                let (phase, shift) = tap_phase(g, kw);
+                let first = (valid.start as isize + shift).max(0) as usize;
                 for f in 0..frames {
-                    let plane = &mut dx[(f * g.c_in + c) * hw..(f * g.c_in + c + 1) * hw];
+                    let plane = (f * g.c_in + c) * g.h;
                     for oh in 0..g.ho {
                         let ih = (oh * g.s + kh) as isize - g.p as isize;
                         if ih < 0 || ih >= g.h as isize {
                             continue;
                         }
                         let src = &row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
-                        let first = ih as usize * g.w + valid.start * g.s + kw - g.p;
-                        let dst = plane[first..].iter_mut().step_by(g.s);
-                        for (d, &v) in dst.zip(&src[valid.clone()]) {
+                        let at = (plane + ih as usize) * row_in + phase * phase_len(g) + first;
+                        for (d, &v) in split[at..at + valid.len()]
+                            .iter_mut()
+                            .zip(&src[valid.clone()])
+                        {
                             *d += v;
                         }
                     }
@@ -568,6 +633,30 @@ fn col2im(g: &Geometry, cols: &[f32], frames: usize, dx: &mut [f32]) {
             }
         }
     }
+}
+
+/// The frames' rows split into column phases for [`im2col`] (at stride 1, the frames
+/// themselves), in `buf`.
+fn phases<'a>(g: &Geometry, x: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
+    if g.s == 1 {
+        return x;
+    }
+    let n = x.len() / g.w * g.s * phase_len(g);
+    buf.resize(n, 0.0);
+    split_phases(g, x, &mut buf[..n]);
+    &buf[..n]
+}
+
+/// [`col2im`] of `cols` onto frames `dx` (zero on entry), through the phase-split `buf`.
+fn col2im_frames(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
+    if g.s == 1 {
+        return col2im(g, cols, frames, dx);
+    }
+    let n = dx.len() / g.w * g.s * phase_len(g);
+    buf.clear();
+    buf.resize(n, 0.0);
+    col2im(g, cols, frames, &mut buf[..n]);
+    merge_phases(g, &buf[..n], dx);
 }
 
 /// `[frames, c_out, pixels]` to `[c_out, frames * pixels]`, so a chunk of frames is one matrix.
@@ -654,11 +743,17 @@ fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -
     y.par_chunks_mut(fpc * c_out * px)
         .zip(xs.par_chunks(fpc * c_in * h * w))
         .for_each_init(
-            || (vec![0f32; taps * fpc * px], vec![0f32; c_out * fpc * px]),
-            |(cols, out), (y, x)| {
+            || {
+                (
+                    vec![0f32; taps * fpc * px],
+                    vec![0f32; c_out * fpc * px],
+                    Vec::new(),
+                )
+            },
+            |(cols, out, split), (y, x)| {
                 let frames = y.len() / (c_out * px);
                 let n = frames * px;
-                im2col(&g, x, frames, cols);
+                im2col(&g, phases(&g, x, split), frames, cols);
                 // Y [c_out, n] = W [c_out, taps] · cols [taps, n]
                 gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
                 scatter_channels(&out[..c_out * n], frames, c_out, px, y);
@@ -690,14 +785,20 @@ fn input_grad(
     dx.par_chunks_mut(fpc * c_in * height * width)
         .zip(dy.par_chunks(fpc * c_out * px))
         .for_each_init(
-            || (vec![0f32; c_out * fpc * px], vec![0f32; taps * fpc * px]),
-            |(gathered, cols), (dx, dy)| {
+            || {
+                (
+                    vec![0f32; c_out * fpc * px],
+                    vec![0f32; taps * fpc * px],
+                    Vec::new(),
+                )
+            },
+            |(gathered, cols, split), (dx, dy)| {
                 let frames = dy.len() / (c_out * px);
                 let n = frames * px;
                 gather_channels(dy, frames, c_out, px, gathered);
                 // cols [taps, n] = Wᵀ [taps, c_out] · dY [c_out, n]
                 gemm_rm(taps, n, c_out, cols, false, wt, 1, taps, gathered, n, 1);
-                col2im(&g, &cols[..taps * n], frames, dx);
+                col2im_frames(&g, &cols[..taps * n], frames, split, dx);
             },
         );
     FlexTensor::from_data(TensorData::new(dx, [b, c_in, height, width]))
@@ -729,13 +830,14 @@ fn weight_grad(
             let mut acc = vec![0f32; c_out * taps];
             let mut gathered = vec![0f32; c_out * fpc * px];
             let mut cols = vec![0f32; taps * fpc * px];
+            let mut split = Vec::new();
             for chunk in group * per_group..((group + 1) * per_group).min(chunks) {
                 let x = &xs[chunk * x_chunk..((chunk + 1) * x_chunk).min(xs.len())];
                 let dy = &dy[chunk * dy_chunk..((chunk + 1) * dy_chunk).min(dy.len())];
                 let frames = dy.len() / (c_out * px);
                 let n = frames * px;
                 gather_channels(dy, frames, c_out, px, &mut gathered);
-                im2col(&g, x, frames, &mut cols);
+                im2col(&g, phases(&g, x, &mut split), frames, &mut cols);
                 // dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps]
                 gemm_rm(c_out, taps, n, &mut acc, true, &gathered, n, 1, &cols, 1, n);
             }
