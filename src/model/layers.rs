@@ -6,8 +6,15 @@ use burn::tensor::Device;
 use burn::tensor::Tensor;
 use burn::tensor::activation::silu;
 
+use super::layer_norm::{layer_norm, layer_norm_silu};
+
 /// LayerNorm epsilon of the reference's attention and feed-forward blocks.
 pub const BLOCK_NORM_EPS: f64 = 1e-6;
+
+/// LayerNorm epsilon everywhere else (torch's and burn's default). burn keeps a module's
+/// epsilon private, and the fused kernels of [`layer_norm`](super::layer_norm) need it, so every
+/// layer norm is built from one of these two constants.
+pub const NORM_EPS: f64 = 1e-5;
 
 /// `Linear(no bias) -> LayerNorm -> SiLU`, the unit of every MLP in the model.
 #[derive(Module, Debug)]
@@ -23,7 +30,9 @@ impl LinearNormSilu {
             linear: LinearConfig::new(d_input, d_output)
                 .with_bias(false)
                 .init(device),
-            norm: LayerNormConfig::new(d_output).init(device),
+            norm: LayerNormConfig::new(d_output)
+                .with_epsilon(NORM_EPS)
+                .init(device),
         }
     }
 
@@ -31,7 +40,7 @@ impl LinearNormSilu {
     /// - `x`: `[..., d_input]`
     /// - output: `[..., d_output]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        silu(self.norm.forward(self.linear.forward(x)))
+        layer_norm_silu(&self.norm, NORM_EPS, self.linear.forward(x))
     }
 }
 
@@ -93,6 +102,6 @@ impl FeedForward {
         let y = self
             .dropout
             .forward(self.w2.forward(silu(self.w1.forward(x.clone()))));
-        self.norm.forward(x + y)
+        layer_norm(&self.norm, BLOCK_NORM_EPS, x + y)
     }
 }

@@ -30,6 +30,7 @@ pub mod conv;
 pub mod error;
 pub mod heads;
 pub mod latent;
+pub mod layer_norm;
 pub mod layers;
 pub mod losses;
 pub mod norm_act;

@@ -367,7 +367,7 @@ fn affine(gamma: f32, beta: f32, mean: f32, variance: f32, epsilon: f64) -> (f32
 }
 
 #[inline(always)]
-fn sigmoid(z: f32) -> f32 {
+pub(super) fn sigmoid(z: f32) -> f32 {
     1.0 / (1.0 + exp(-z))
 }
 
@@ -399,7 +399,7 @@ fn exp(x: f32) -> f32 {
 
 /// Lanes of partial sums: a float sum in one accumulator is a serial chain the compiler may
 /// not reorder, so it would not vectorise.
-const LANES: usize = 8;
+pub(super) const LANES: usize = 8;
 
 /// Runs `f` over `(dst, a, b)` element by element and sums the two values it returns, in
 /// [`LANES`] interleaved accumulators (a fixed order: the result is deterministic).
@@ -433,7 +433,7 @@ fn lane_sums<F: Fn(&mut f32, f32, f32) -> [f32; 2]>(
 
 /// Sums of `f(x)` over `xs` in [`LANES`] interleaved accumulators.
 #[inline(always)]
-fn lane_sum<F: Fn(f32) -> f32>(xs: &[f32], f: F) -> f32 {
+pub(super) fn lane_sum<F: Fn(f32) -> f32>(xs: &[f32], f: F) -> f32 {
     let mut s = [0f32; LANES];
     let whole = xs.len() / LANES * LANES;
     for chunk in xs[..whole].chunks_exact(LANES) {

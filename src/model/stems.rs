@@ -2,8 +2,10 @@
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor};
+
+use super::layer_norm::{layer_norm, layer_norm_silu};
+use super::layers::NORM_EPS;
 
 /// Sizes of one token stem.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,11 +23,15 @@ impl TokenStemConfig {
             linear1: LinearConfig::new(self.d_input, self.d_model)
                 .with_bias(false)
                 .init(device),
-            norm1: LayerNormConfig::new(self.d_model).init(device),
+            norm1: LayerNormConfig::new(self.d_model)
+                .with_epsilon(NORM_EPS)
+                .init(device),
             linear2: LinearConfig::new(self.d_model, self.d_model)
                 .with_bias(false)
                 .init(device),
-            norm2: LayerNormConfig::new(self.d_model).init(device),
+            norm2: LayerNormConfig::new(self.d_model)
+                .with_epsilon(NORM_EPS)
+                .init(device),
             d_input: self.d_input,
         }
     }
@@ -52,7 +58,11 @@ impl TokenStem {
             "stem input has {d} features, expected {}",
             self.d_input
         );
-        let x = silu(self.norm1.forward(self.linear1.forward(latent_and_action)));
-        self.norm2.forward(self.linear2.forward(x))
+        let x = layer_norm_silu(
+            &self.norm1,
+            NORM_EPS,
+            self.linear1.forward(latent_and_action),
+        );
+        layer_norm(&self.norm2, NORM_EPS, self.linear2.forward(x))
     }
 }

@@ -14,6 +14,7 @@ use burn::nn::{
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::layer_norm::layer_norm;
 use super::layers::{BLOCK_NORM_EPS, FeedForward};
 
 /// Added to attention scores of masked positions; far below any real score, yet finite so that
@@ -164,7 +165,8 @@ impl AttentionBlock {
         let weights = self.attn_dropout.forward(softmax(scores, 3));
         let context = weights.matmul(v).swap_dims(1, 2).reshape([s, l, h * dk]);
         let y = self.out_dropout.forward(self.out.forward(context));
-        self.ffn.forward(self.norm.forward(residual + y))
+        self.ffn
+            .forward(layer_norm(&self.norm, BLOCK_NORM_EPS, residual + y))
     }
 }
 
@@ -409,7 +411,11 @@ impl SpatialTemporalTransformer {
             .val()
             .slice(offset..offset + t)
             .reshape([1, t, 1, d]);
-        let mut x = self.input_norm.forward(tokens + spatial + temporal);
+        let mut x = layer_norm(
+            &self.input_norm,
+            BLOCK_NORM_EPS,
+            tokens + spatial + temporal,
+        );
 
         // A single new step may see every cached step: no mask needed.
         let mask = (t > 1).then(|| causal_mask_bias(t, offset, &device));
