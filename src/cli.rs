@@ -336,6 +336,7 @@ pub struct DevicesArgs {
 /// The process entry point: parses arguments, runs, prints errors, picks the exit code
 /// (0 success, 1 failure, 2 bad usage, bad config or bad input file).
 pub fn main() -> ExitCode {
+    crate::alloc::keep_freed_memory();
     let cli = Cli::parse();
     crate::logging::init(if cli.quiet {
         -1

@@ -4,6 +4,7 @@
 //! imagination) → [`agent`] (actor-critic) → [`env`]. The binary is a thin layer over [`cli`].
 
 pub mod agent;
+pub mod alloc;
 pub mod cli;
 pub mod commands;
 pub mod config;

@@ -2,7 +2,8 @@
 //! or independent Bernoulli keys (Hollow Knight's W A S D J K L I), whose entropy is the sum of
 //! the keys' entropies.
 
-use burn::tensor::activation::{log_sigmoid, log_softmax, softmax};
+use crate::model::activation::{log_softmax, softmax};
+use burn::tensor::activation::log_sigmoid;
 use burn::tensor::{Distribution, Int, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -32,7 +33,7 @@ impl PolicyKind {
     /// - output: `[n]`
     pub fn log_prob(&self, logits: Tensor<2>, actions: Tensor<2, Int>, n: usize) -> Tensor<1> {
         match *self {
-            PolicyKind::Categorical(_) => log_softmax(logits, 1)
+            PolicyKind::Categorical(_) => log_softmax(logits)
                 .gather(1, actions.reshape([n, 1]))
                 .reshape([n]),
             PolicyKind::MultiBinary(keys) => {
@@ -54,7 +55,7 @@ impl PolicyKind {
         let [n, _] = logits.dims();
         match *self {
             PolicyKind::Categorical(_) => {
-                let logp = log_softmax(logits, 1);
+                let logp = log_softmax(logits);
                 (logp.clone().exp() * logp).sum_dim(1).neg().reshape([n])
             }
             PolicyKind::MultiBinary(_) => {
@@ -129,7 +130,7 @@ impl PolicyKind {
     /// Action probabilities (Categorical) or key probabilities (MultiBinary).
     pub fn probs(&self, logits: Tensor<2>) -> Tensor<2> {
         match *self {
-            PolicyKind::Categorical(_) => softmax(logits, 1),
+            PolicyKind::Categorical(_) => softmax(logits),
             PolicyKind::MultiBinary(_) => burn::tensor::activation::sigmoid(logits),
         }
     }

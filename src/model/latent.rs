@@ -2,7 +2,7 @@
 //!
 //! Distributions are carried as normalised log-probabilities over the last axis.
 
-use burn::tensor::activation::{log_softmax, softmax};
+use super::activation::{log_softmax, softmax};
 use burn::tensor::{Int, Tensor};
 
 /// Log-probabilities of `(1 - unimix) * softmax(logits) + unimix / classes` over the last axis.
@@ -15,10 +15,10 @@ use burn::tensor::{Int, Tensor};
 /// - output: `[..., classes]`
 pub fn unimix_log_probs<const D: usize>(logits: Tensor<D>, unimix: f32) -> Tensor<D> {
     if unimix == 0.0 {
-        return log_softmax(logits, D - 1);
+        return log_softmax(logits);
     }
     let classes = logits.dims()[D - 1] as f32;
-    softmax(logits, D - 1)
+    softmax(logits)
         .mul_scalar(1.0 - unimix)
         .add_scalar(unimix / classes)
         .log()

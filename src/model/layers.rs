@@ -4,8 +4,8 @@ use burn::module::Module;
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::Device;
 use burn::tensor::Tensor;
-use burn::tensor::activation::silu;
 
+use super::activation::silu;
 use super::layer_norm::{layer_norm, layer_norm_silu};
 
 /// LayerNorm epsilon of the reference's attention and feed-forward blocks.

@@ -1,7 +1,8 @@
 //! Scalar transforms and losses: symlog/symexp, the symlog two-hot reward distribution, binary
 //! cross-entropy with logits.
 
-use burn::tensor::activation::{log_softmax, relu, softmax};
+use super::activation::{log_softmax, softmax};
+use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor};
 
 /// `sign(x) * ln(1 + |x|)`.
@@ -91,7 +92,7 @@ impl TwoHot {
             self.num_bins
         );
         let bins = self.bins(&logits.device()).reshape([self.num_bins, 1]);
-        symexp(softmax(logits, 1).matmul(bins).reshape([n]))
+        symexp(softmax(logits).matmul(bins).reshape([n]))
     }
 
     /// Mean cross-entropy between the two-hot targets of `values` and `logits`.
@@ -113,7 +114,7 @@ impl TwoHot {
             "two-hot targets must be one per logit row"
         );
         let target = self.encode(values);
-        (target * log_softmax(logits, 1))
+        (target * log_softmax(logits))
             .sum_dim(1)
             .neg()
             .mean()

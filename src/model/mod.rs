@@ -24,6 +24,7 @@
 //! }
 //! ```
 
+pub mod activation;
 pub mod bench;
 pub mod config;
 pub mod conv;

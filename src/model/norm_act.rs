@@ -376,7 +376,7 @@ pub(super) fn sigmoid(z: f32) -> f32 {
 /// scalar `expf` was the largest single cost of burn's SiLU here. Saturates below -87.3
 /// (to about 1e-38) and above 88.3; NaN stays NaN.
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(super) fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // ln 2 split so that n · LN2_HI is exact for the n that occur.
     const LN2_HI: f32 = 0.693_145_75;

@@ -11,9 +11,9 @@ use burn::module::{Module, Param};
 use burn::nn::{
     Dropout, DropoutConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
 };
-use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::activation::softmax;
 use super::layer_norm::layer_norm;
 use super::layers::{BLOCK_NORM_EPS, FeedForward};
 
@@ -162,7 +162,7 @@ impl AttentionBlock {
             );
             scores = scores + bias.reshape([1, 1, l, total]);
         }
-        let weights = self.attn_dropout.forward(softmax(scores, 3));
+        let weights = self.attn_dropout.forward(softmax(scores));
         let context = weights.matmul(v).swap_dims(1, 2).reshape([s, l, h * dk]);
         let y = self.out_dropout.forward(self.out.forward(context));
         self.ffn
