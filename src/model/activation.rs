@@ -362,8 +362,11 @@ mod tests {
         }
         // NaN stays NaN (the train step's non-finite guard reads it).
         let nan = Tensor::<1>::from_floats([0.0, f32::NAN, 1.0], &device);
-        let data = softmax(nan.clone()).into_data().to_vec::<f32>().unwrap();
+        let data = softmax(nan.clone())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         assert!(data.iter().all(|v| v.is_nan()), "{data:?}");
-        assert!(silu(nan).into_data().to_vec::<f32>().unwrap()[1].is_nan());
+        assert!(silu(nan).into_data().try_to_vec::<f32>().unwrap()[1].is_nan());
     }
 }
