@@ -26,7 +26,12 @@
 //! Why chunks of frames: flex's forward runs one product per frame, which at the VAE's late
 //! layers (4 x 4 and 8 x 8 outputs) is 16 or 64 columns against a weight packed anew each
 //! time. Measured (`cargo bench --bench conv -- 512 2`, 512 frames, forward + backward of the
-//! eight VAE layers, 2-core EPYC): 2.3 s here against burn's 4.2 s, 1.3x to 4.0x per layer.
+//! eight VAE layers, 2-core EPYC): 1.9 s here against burn's 4.1 s, 1.3x to 4.8x per layer.
+//!
+//! Why phase-split rows: at stride 2 each kernel tap reads every second input column, a gather
+//! that did not vectorise (im2col was a tenth of a world-model update's samples in `perf`).
+//! Splitting each input row once into its even and odd columns makes every tap's read a
+//! contiguous run (`split_phases`); col2im adds into the split rows and interleaves them back.
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
