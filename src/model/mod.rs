@@ -25,6 +25,7 @@
 //! ```
 
 pub mod activation;
+pub mod adam;
 pub mod bench;
 pub mod config;
 pub mod conv;

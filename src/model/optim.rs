@@ -5,7 +5,7 @@
 //! does that itself.
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::Tensor;
 
 use super::config::WorldModelConfig;
@@ -266,11 +266,7 @@ pub struct ClippedAdam {
 impl ClippedAdam {
     pub fn new(lr: f64, eps: f32, beta1: f32, beta2: f32, max_grad_norm: f32) -> Self {
         Self {
-            optim: AdamConfig::new()
-                .with_beta_1(beta1)
-                .with_beta_2(beta2)
-                .with_epsilon(eps)
-                .init(),
+            optim: super::adam::FusedAdam::module_optimizer(beta1, beta2, eps),
             lr,
             max_grad_norm,
         }
