@@ -312,7 +312,9 @@ mod tests {
         let w = Tensor::<D>::random(x.dims(), Distribution::Normal(0.0, 1.0), &x.device());
         let (y, want) = (ours(x.clone()), theirs(x.clone()));
         let err = rel_err(y.clone().inner(), want.clone().inner());
-        assert!(err < 1e-5, "{name} {:?} forward: {err}", x.dims());
+        // 1e-4: over a 40,000-wide row the two f32 normalisers, summed in different orders,
+        // differ by about 1.4e-5 relative.
+        assert!(err < 1e-4, "{name} {:?} forward: {err}", x.dims());
         let g = x
             .grad(&(y * w.clone()).sum().backward())
             .expect("our gradient");

@@ -407,6 +407,7 @@ fn supported_conv(conv: &Conv2d, x: &Tensor<4>) -> Option<usize> {
     let fits = h + 2 * padding >= conv.kernel_size[0] && w + 2 * padding >= conv.kernel_size[1];
     (fits
         && on_flex_f32(x)
+        && conv.weight.val().device() == x.device()
         && square_plain(conv.stride, conv.kernel_size, conv.dilation, conv.groups))
     .then_some(padding)
 }
@@ -421,8 +422,9 @@ fn supported_deconv(deconv: &ConvTranspose2d, x: &Tensor<4>) -> Option<usize> {
         deconv.groups,
     );
     let fits = h >= 1 && (h - 1) * deconv.stride[0] + deconv.kernel_size[0] > 2 * p;
-    (square && fits && deconv.padding[1] == p && deconv.padding_out == [0, 0] && on_flex_f32(x))
-        .then_some(p)
+    let same_device = deconv.weight.val().device() == x.device();
+    let plain = deconv.padding[1] == p && deconv.padding_out == [0, 0];
+    (square && fits && plain && same_device && on_flex_f32(x)).then_some(p)
 }
 
 fn dims4(t: &FlexTensor) -> [usize; 4] {

@@ -303,7 +303,11 @@ fn fused<const D: usize>(norm: &LayerNorm, epsilon: f64, x: Tensor<D>, act: bool
 }
 
 fn fusable<const D: usize>(norm: &LayerNorm, x: &Tensor<D>) -> bool {
-    on_flex_f32(x) && norm.beta.is_some() && x.dims()[D - 1] == norm.gamma.dims()[0]
+    // The parameters on the input's device too: the kernels take all operands as one backend's.
+    on_flex_f32(x)
+        && norm.beta.is_some()
+        && x.dims()[D - 1] == norm.gamma.dims()[0]
+        && norm.gamma.val().device() == x.device()
 }
 
 /// `norm.forward(x)` for a `norm` built with `epsilon`, fused on flex (see the module doc).

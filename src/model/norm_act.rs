@@ -283,7 +283,9 @@ impl<B: Backend + FusedBatchNormSilu, C: CheckpointStrategy> FusedBatchNormSilu 
 pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     let device = x.device();
     let [_, channels, _, _] = x.dims();
-    if !on_flex_f32(&x) || channels != norm.gamma.dims()[0] {
+    // The parameters on the input's device too: the kernels take all operands as one backend's.
+    let same_device = norm.gamma.val().device() == device;
+    if !on_flex_f32(&x) || channels != norm.gamma.dims()[0] || !same_device {
         return silu(norm.forward(x));
     }
     let train = device.is_autodiff() && norm.training.is_enabled();
