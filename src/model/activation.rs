@@ -12,7 +12,7 @@
 //! row's sums run in a fixed order, so results do not depend on the thread count. Other
 //! backends and dtypes run burn's own functions.
 
-use super::conv::on_flex_f32;
+use super::conv::{f32_data, on_flex_f32};
 use super::norm_act::{exp, lane_sum, sigmoid};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -22,7 +22,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
-use burn::tensor::{DType, Tensor, TensorData, activation};
+use burn::tensor::{Tensor, TensorData, activation};
 use rayon::prelude::*;
 
 /// SiLU and softmax over the last axis.
@@ -264,11 +264,6 @@ pub fn log_softmax<const D: usize>(x: Tensor<D>) -> Tensor<D> {
         x.into_dispatch(),
         true,
     ))
-}
-
-fn f32_data(t: &FlexTensor) -> FlexTensor {
-    assert_eq!(t.dtype(), DType::F32, "the fused activations are f32");
-    t.to_contiguous()
 }
 
 fn like(values: Vec<f32>, t: &FlexTensor) -> FlexTensor {

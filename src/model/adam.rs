@@ -13,7 +13,7 @@
 //! checkpoint is unchanged, and takes burn's own `Adam` for other backends, dtypes, AMSGrad or
 //! weight decay (none of which octorm configures).
 
-use super::conv::on_flex_f32;
+use super::conv::{f32_data, on_flex_f32};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
@@ -178,11 +178,12 @@ impl Optimizer for FusedAdam {
         let amsgrad = state
             .as_ref()
             .is_some_and(|s| s.momentum.max_moment_2.is_some());
-        let moments_on_flex = state
-            .as_ref()
-            .is_none_or(|s| on_flex_f32(&s.momentum.moment_1) && on_flex_f32(&s.momentum.moment_2));
+        // The moments are moved to the parameter's device below; only their dtype decides.
+        let moments_f32 = state.as_ref().is_none_or(|s| {
+            s.momentum.moment_1.dtype() == DType::F32 && s.momentum.moment_2.dtype() == DType::F32
+        });
         let same_device = grad.device() == tensor.device();
-        if amsgrad || !moments_on_flex || !on_flex_f32(&tensor) || !same_device {
+        if amsgrad || !moments_f32 || !on_flex_f32(&tensor) || !same_device {
             return self.burn.step(lr, tensor, grad, state);
         }
         // A first step from zero moments: b1 · 0 + g f1 is exactly burn's g f1.
@@ -219,11 +220,6 @@ impl Optimizer for FusedAdam {
         state.momentum = state.momentum.to_device(device);
         state
     }
-}
-
-fn f32_data(t: &FlexTensor) -> FlexTensor {
-    assert_eq!(t.dtype(), DType::F32, "the fused Adam step is f32");
-    t.to_contiguous()
 }
 
 #[cfg(test)]

@@ -380,6 +380,15 @@ pub(crate) fn on_flex_f32<const D: usize>(x: &Tensor<D>) -> bool {
     x.dtype() == DType::F32 && (device == Device::flex() || device == Device::flex().autodiff())
 }
 
+/// [`on_flex_f32`] for `x`, with the module parameter `param` on the same device: the kernels
+/// take all their operands as one backend's, and mixed ones are misread, not refused.
+pub(crate) fn on_flex_f32_with<const D: usize, const E: usize>(
+    x: &Tensor<D>,
+    param: &Tensor<E>,
+) -> bool {
+    on_flex_f32(x) && param.device() == x.device()
+}
+
 fn square_plain(
     stride: [usize; 2],
     kernel: [usize; 2],
@@ -406,8 +415,7 @@ fn supported_conv(conv: &Conv2d, x: &Tensor<4>) -> Option<usize> {
     let [_, _, h, w] = x.dims();
     let fits = h + 2 * padding >= conv.kernel_size[0] && w + 2 * padding >= conv.kernel_size[1];
     (fits
-        && on_flex_f32(x)
-        && conv.weight.val().device() == x.device()
+        && on_flex_f32_with(x, &conv.weight.val())
         && square_plain(conv.stride, conv.kernel_size, conv.dilation, conv.groups))
     .then_some(padding)
 }
@@ -422,9 +430,8 @@ fn supported_deconv(deconv: &ConvTranspose2d, x: &Tensor<4>) -> Option<usize> {
         deconv.groups,
     );
     let fits = h >= 1 && (h - 1) * deconv.stride[0] + deconv.kernel_size[0] > 2 * p;
-    let same_device = deconv.weight.val().device() == x.device();
     let plain = deconv.padding[1] == p && deconv.padding_out == [0, 0];
-    (square && fits && plain && same_device && on_flex_f32(x)).then_some(p)
+    (square && fits && plain && on_flex_f32_with(x, &deconv.weight.val())).then_some(p)
 }
 
 fn dims4(t: &FlexTensor) -> [usize; 4] {
@@ -433,11 +440,13 @@ fn dims4(t: &FlexTensor) -> [usize; 4] {
     [s[0], s[1], s[2], s[3]]
 }
 
-fn f32_data(t: &FlexTensor) -> FlexTensor {
+/// `t` as contiguous f32 data, what every fused CPU kernel (here, `norm_act`, `layer_norm`,
+/// `activation`, `adam`) reads.
+pub(crate) fn f32_data(t: &FlexTensor) -> FlexTensor {
     assert_eq!(
         t.dtype(),
         DType::F32,
-        "the gemm convolution kernels are f32"
+        "the fused CPU kernels take f32 tensors"
     );
     t.to_contiguous()
 }

@@ -18,8 +18,8 @@
 //! it built the module with. Other backends and dtypes, and modules without a bias, run burn's
 //! own ops.
 
-use super::conv::on_flex_f32;
-use super::norm_act::{LANES, lane_sum, sigmoid};
+use super::conv::{f32_data, on_flex_f32_with};
+use super::norm_act::{LANES, lane_sum, sigmoid, with_vector_pair};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -31,8 +31,8 @@ use burn::backend::{
     Autodiff, AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension,
 };
 use burn::nn::LayerNorm;
+use burn::tensor::Tensor;
 use burn::tensor::activation::silu;
-use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 
 /// `layer_norm(x)` over the last axis, optionally followed by SiLU.
@@ -100,11 +100,7 @@ impl FusedLayerNorm for Flex {
                 }
             });
         let (mean, rstd): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
-        (
-            FlexTensor::from_data(TensorData::new(y, x.shape().to_vec())),
-            FlexTensor::from_data(TensorData::new(mean, [rows])),
-            FlexTensor::from_data(TensorData::new(rstd, [rows])),
-        )
+        with_vector_pair(y, &x, mean, rstd)
     }
 
     fn fused_layer_norm_backward(
@@ -173,11 +169,7 @@ impl FusedLayerNorm for Flex {
             dgamma.iter_mut().zip(g).for_each(|(a, v)| *a += v);
             dbeta.iter_mut().zip(b).for_each(|(a, v)| *a += v);
         }
-        (
-            FlexTensor::from_data(TensorData::new(dx, x.shape().to_vec())),
-            FlexTensor::from_data(TensorData::new(dgamma, [d])),
-            FlexTensor::from_data(TensorData::new(dbeta, [d])),
-        )
+        with_vector_pair(dx, &x, dgamma, dbeta)
     }
 }
 
@@ -303,11 +295,9 @@ fn fused<const D: usize>(norm: &LayerNorm, epsilon: f64, x: Tensor<D>, act: bool
 }
 
 fn fusable<const D: usize>(norm: &LayerNorm, x: &Tensor<D>) -> bool {
-    // The parameters on the input's device too: the kernels take all operands as one backend's.
-    on_flex_f32(x)
+    on_flex_f32_with(x, &norm.gamma.val())
         && norm.beta.is_some()
         && x.dims()[D - 1] == norm.gamma.dims()[0]
-        && norm.gamma.val().device() == x.device()
 }
 
 /// `norm.forward(x)` for a `norm` built with `epsilon`, fused on flex (see the module doc).
@@ -335,11 +325,6 @@ pub fn layer_norm_silu<const D: usize>(norm: &LayerNorm, epsilon: f64, x: Tensor
     } else {
         silu(norm.forward(x))
     }
-}
-
-fn f32_data(t: &FlexTensor) -> FlexTensor {
-    assert_eq!(t.dtype(), DType::F32, "the fused layer norm is f32");
-    t.to_contiguous()
 }
 
 fn last_dim(t: &FlexTensor) -> usize {

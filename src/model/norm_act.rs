@@ -18,7 +18,7 @@
 //! statistics otherwise, and the same momentum update. Other backends and dtypes, and inference
 //! statistics on an autodiff device (a frozen layer), run burn's `silu(norm.forward(x))`.
 
-use super::conv::on_flex_f32;
+use super::conv::{f32_data, on_flex_f32_with};
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -31,7 +31,7 @@ use burn::backend::{
 };
 use burn::nn::BatchNorm;
 use burn::tensor::activation::silu;
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 /// `silu(batch_norm(x))` for `[batch, channels, height, width]` activations.
@@ -84,7 +84,7 @@ impl FusedBatchNormSilu for Flex {
             .collect();
         let (mean, variance): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         let y = shape.apply(xs, &gamma, &beta, &mean, &variance, epsilon);
-        with_channel_pair(y, &x, mean, variance)
+        with_vector_pair(y, &x, mean, variance)
     }
 
     fn batch_norm_silu_train_backward(
@@ -152,7 +152,7 @@ impl FusedBatchNormSilu for Flex {
             })
             .collect();
         let (dgamma, dbeta): (Vec<f32>, Vec<f32>) = sums.into_iter().unzip();
-        with_channel_pair(dx, &x, dgamma, dbeta)
+        with_vector_pair(dx, &x, dgamma, dbeta)
     }
 
     fn batch_norm_silu_eval(
@@ -283,9 +283,7 @@ impl<B: Backend + FusedBatchNormSilu, C: CheckpointStrategy> FusedBatchNormSilu 
 pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     let device = x.device();
     let [_, channels, _, _] = x.dims();
-    // The parameters on the input's device too: the kernels take all operands as one backend's.
-    let same_device = norm.gamma.val().device() == device;
-    if !on_flex_f32(&x) || channels != norm.gamma.dims()[0] || !same_device {
+    if !on_flex_f32_with(&x, &norm.gamma.val()) || channels != norm.gamma.dims()[0] {
         return silu(norm.forward(x));
     }
     let train = device.is_autodiff() && norm.training.is_enabled();
@@ -332,13 +330,9 @@ pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     ))
 }
 
-fn f32_data(t: &FlexTensor) -> FlexTensor {
-    assert_eq!(t.dtype(), DType::F32, "the fused batch norm is f32");
-    t.to_contiguous()
-}
-
-/// A tensor shaped like `like` and two `[channels]` vectors, as the kernels return them.
-fn with_channel_pair(
+/// A tensor shaped like `like` and two 1-d vectors (per channel, per row), as the kernels
+/// return them.
+pub(super) fn with_vector_pair(
     values: Vec<f32>,
     like: &FlexTensor,
     a: Vec<f32>,
