@@ -96,6 +96,8 @@ OCTORM = {
 CONFIG = {"both": "atari_vector_visual", "visual": "atari_visual", "objects": "atari_vector"}
 AGENT = {"both": "agents.vector_visual.agent", "visual": "agents.visual.agent", "objects": "agents.vector.agent"}
 NUM_ACTIONS = 18
+# Timed policy sample steps, at least (as octorm bench train-step times them).
+POLICY_STEPS = 30
 IMAGE = 64
 PARTS = [
     "world_model_update",
@@ -313,7 +315,9 @@ def run_case(torch, args, name):
     context_state = collections.deque(maxlen=eval_ctx + 1)
     context_action = collections.deque(maxlen=eval_ctx)
     fill = eval_ctx + 4 + args.warmup
-    for i in range(fill + max(args.reps, 1)):
+    # At least POLICY_STEPS timed steps: a step takes milliseconds, and the median of two
+    # (as many as --reps) swung by 30 % between runs.
+    for i in range(fill + max(args.reps, POLICY_STEPS)):
         context_state.append(random_observation(torch, modules, k, obj_dim))
         started = time.perf_counter()
         if len(context_action) == 0:  # an episode's first step: a NOOP, no history yet

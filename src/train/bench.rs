@@ -154,8 +154,11 @@ fn random_replay(c: &Config, obj_dim: usize, actions: usize, steps: usize) -> Re
     replay
 }
 
-/// Times one case: `warmup` untimed and `reps` timed schedule cycles, and as many policy steps
-/// as the acting context is long (after filling it).
+/// Timed policy sample steps, at least.
+const POLICY_STEPS: usize = 30;
+
+/// Times one case: `warmup` untimed and `reps` timed schedule cycles, and `reps` (at least
+/// [`POLICY_STEPS`]) policy steps after filling the acting context.
 pub fn run_case(
     case: &TrainStepCase,
     device: &Device,
@@ -239,7 +242,9 @@ pub fn run_case(
     } else {
         0
     };
-    for i in 0..(t.env_context + 4 + warmup + reps.max(1)) {
+    // At least POLICY_STEPS timed steps: a step takes milliseconds, and the median of two
+    // (as many as `reps`) swung by 30 % between runs.
+    for i in 0..(t.env_context + 4 + warmup + reps.max(POLICY_STEPS)) {
         let perceived = super::Perceived {
             frame: (0..side * side * 3)
                 .map(|_| act_rng.random::<u8>())
