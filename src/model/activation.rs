@@ -14,6 +14,7 @@
 
 use super::conv::{f32_data, on_flex_f32};
 use super::norm_act::{exp, lane_sum, sigmoid};
+use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -59,9 +60,14 @@ impl FusedActivation for Flex {
         y.par_chunks_mut(CHUNK)
             .zip(xs.par_chunks(CHUNK))
             .for_each(|(y, x)| {
-                for (y, &x) in y.iter_mut().zip(x) {
-                    *y = x * sigmoid(x);
-                }
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        for (y, &x) in y.iter_mut().zip(x) {
+                            *y = x * sigmoid(x);
+                        }
+                    },
+                )
             });
         like(y, &x)
     }
@@ -74,10 +80,15 @@ impl FusedActivation for Flex {
         dx.par_chunks_mut(CHUNK)
             .zip(xs.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
             .for_each(|(dx, (x, dy))| {
-                for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
-                    let s = sigmoid(x);
-                    *dx = dy * s * (1.0 + x * (1.0 - s));
-                }
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        for ((dx, &x), &dy) in dx.iter_mut().zip(x).zip(dy) {
+                            let s = sigmoid(x);
+                            *dx = dy * s * (1.0 + x * (1.0 - s));
+                        }
+                    },
+                )
             });
         like(dx, &x)
     }
@@ -91,23 +102,28 @@ impl FusedActivation for Flex {
         y.par_chunks_mut(per)
             .zip(xs.par_chunks(per))
             .for_each(|(y, x)| {
-                for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
-                    let max = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-                    // A row of -inf (nothing to attend to) gives NaN, as burn's ops do.
-                    for (y, &x) in y.iter_mut().zip(x) {
-                        *y = exp(x - max);
-                    }
-                    let sum = lane_sum(y, |v| v);
-                    if log {
-                        let shift = max + sum.ln();
-                        for (y, &x) in y.iter_mut().zip(x) {
-                            *y = x - shift;
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+                            let max = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+                            // A row of -inf (nothing to attend to) gives NaN, as burn's ops do.
+                            for (y, &x) in y.iter_mut().zip(x) {
+                                *y = exp(x - max);
+                            }
+                            let sum = lane_sum(y, |v| v);
+                            if log {
+                                let shift = max + sum.ln();
+                                for (y, &x) in y.iter_mut().zip(x) {
+                                    *y = x - shift;
+                                }
+                            } else {
+                                let inv = 1.0 / sum;
+                                y.iter_mut().for_each(|y| *y *= inv);
+                            }
                         }
-                    } else {
-                        let inv = 1.0 / sum;
-                        y.iter_mut().for_each(|y| *y *= inv);
-                    }
-                }
+                    },
+                )
             });
         like(y, &x)
     }
@@ -126,22 +142,27 @@ impl FusedActivation for Flex {
         dx.par_chunks_mut(per)
             .zip(ys.par_chunks(per).zip(dy.par_chunks(per)))
             .for_each(|(dx, (ys, dy))| {
-                let rows = dx.chunks_exact_mut(d).zip(ys.chunks_exact(d));
-                for ((dx, y), dy) in rows.zip(dy.chunks_exact(d)) {
-                    if log {
-                        // dx = dy - softmax · Σ dy
-                        let total = lane_sum(dy, |v| v);
-                        for ((dx, &y), &g) in dx.iter_mut().zip(y).zip(dy) {
-                            *dx = g - exp(y) * total;
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        let rows = dx.chunks_exact_mut(d).zip(ys.chunks_exact(d));
+                        for ((dx, y), dy) in rows.zip(dy.chunks_exact(d)) {
+                            if log {
+                                // dx = dy - softmax · Σ dy
+                                let total = lane_sum(dy, |v| v);
+                                for ((dx, &y), &g) in dx.iter_mut().zip(y).zip(dy) {
+                                    *dx = g - exp(y) * total;
+                                }
+                            } else {
+                                // dx = y (dy - Σ dy y)
+                                let dot: f32 = y.iter().zip(dy).map(|(&y, &g)| y * g).sum();
+                                for ((dx, &y), &g) in dx.iter_mut().zip(y).zip(dy) {
+                                    *dx = y * (g - dot);
+                                }
+                            }
                         }
-                    } else {
-                        // dx = y (dy - Σ dy y)
-                        let dot: f32 = y.iter().zip(dy).map(|(&y, &g)| y * g).sum();
-                        for ((dx, &y), &g) in dx.iter_mut().zip(y).zip(dy) {
-                            *dx = y * (g - dot);
-                        }
-                    }
-                }
+                    },
+                )
             });
         like(dx, &y)
     }

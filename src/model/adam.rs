@@ -14,6 +14,7 @@
 //! weight decay (none of which octorm configures).
 
 use super::conv::{f32_data, on_flex_f32};
+use super::simd::vectorised;
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
@@ -87,18 +88,23 @@ impl FusedAdamStep for Flex {
             .zip(ps.par_chunks(CHUNK).zip(gs.par_chunks(CHUNK)))
             .zip(ms.par_chunks(CHUNK).zip(vs.par_chunks(CHUNK)))
             .for_each(|(((po, (mo, vo)), (p, g)), (m, v))| {
-                let outs = po.iter_mut().zip(mo.iter_mut()).zip(vo.iter_mut());
-                let ins = p.iter().zip(g).zip(m.iter().zip(v));
-                for (((po, mo), vo), ((&p, &g), (&m, &v))) in outs.zip(ins) {
-                    // burn's order: moment_1 b1 + g f1; moment_2 b2 + g² f2;
-                    // m cf / (sqrt(v) + ε'); param - update lr.
-                    let m = m * beta_1 + g * f1;
-                    let v = v * beta_2 + (g * g) * f2;
-                    let update = (m * combined_factor) / (v.sqrt() + epsilon);
-                    *mo = m;
-                    *vo = v;
-                    *po = p - update * lr;
-                }
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        let outs = po.iter_mut().zip(mo.iter_mut()).zip(vo.iter_mut());
+                        let ins = p.iter().zip(g).zip(m.iter().zip(v));
+                        for (((po, mo), vo), ((&p, &g), (&m, &v))) in outs.zip(ins) {
+                            // burn's order: moment_1 b1 + g f1; moment_2 b2 + g² f2;
+                            // m cf / (sqrt(v) + ε'); param - update lr.
+                            let m = m * beta_1 + g * f1;
+                            let v = v * beta_2 + (g * g) * f2;
+                            let update = (m * combined_factor) / (v.sqrt() + epsilon);
+                            *mo = m;
+                            *vo = v;
+                            *po = p - update * lr;
+                        }
+                    },
+                )
             });
         let shape = param.shape().to_vec();
         let make = |values| FlexTensor::from_data(TensorData::new(values, shape.clone()));

@@ -33,6 +33,7 @@
 //! Splitting each input row once into its even and odd columns makes every tap's read a
 //! contiguous run (`split_phases`); col2im adds into the split rows and interleaves them back.
 
+use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -455,6 +456,10 @@ pub(crate) fn f32_data(t: &FlexTensor) -> FlexTensor {
 /// late layers (4 x 4 outputs) still make one large product.
 const CHUNK_PIXELS: usize = 1024;
 
+/// Chunks per call at least (batch permitting): the acting step's 17 frames at the 8 x 8 and
+/// 4 x 4 layers had made two chunks (16 frames and 1) and one, leaving a core idle.
+const MIN_CHUNKS: usize = 8;
+
 /// Partial weight gradients summed at the end (enough to keep both cores busy).
 const WEIGHT_GRAD_GROUPS: usize = 8;
 
@@ -499,8 +504,15 @@ impl Geometry {
     fn out_pixels(&self) -> usize {
         self.ho * self.wo
     }
+    /// Frames per chunk: about [`CHUNK_PIXELS`] output pixels, but at least [`MIN_CHUNKS`]
+    /// chunks of even size where the batch has that many frames. A function of the shape
+    /// alone, so the split (and the weight gradient's summation order) does not depend on the
+    /// thread count.
     fn frames_per_chunk(&self, batch: usize) -> usize {
-        (CHUNK_PIXELS / self.out_pixels()).clamp(1, batch.max(1))
+        let batch = batch.max(1);
+        let by_size = (CHUNK_PIXELS / self.out_pixels()).clamp(1, batch);
+        let chunks = batch.div_ceil(by_size).max(MIN_CHUNKS.min(batch));
+        batch.div_ceil(chunks)
     }
 }
 
@@ -615,6 +627,7 @@ fn im2col(g: &Geometry, split: &[f32], frames: usize, cols: &mut [f32]) {
 
 /// Adds each tap of `cols` (laid out as [`im2col`] writes it) onto the input pixel it reads,
 /// in phase-split rows (`split`, zeroed by the caller; [`merge_phases`] turns it into frames).
+#[inline(always)]
 fn col2im(g: &Geometry, cols: &[f32], frames: usize, split: &mut [f32]) {
     let (row_in, px) = (g.s * phase_len(g), g.out_pixels());
     let row_len = frames * px;
@@ -665,13 +678,20 @@ fn phases<'a>(g: &Geometry, x: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
 
 /// [`col2im`] of `cols` onto frames `dx` (zero on entry), through the phase-split `buf`.
 fn col2im_frames(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
+    // The scatter-add is the one loop here with arithmetic that runs wider with AVX2.
     if g.s == 1 {
-        return col2im(g, cols, frames, dx);
+        return vectorised(
+            #[inline(always)]
+            || col2im(g, cols, frames, dx),
+        );
     }
     let n = dx.len() / g.w * g.s * phase_len(g);
     buf.clear();
     buf.resize(n, 0.0);
-    col2im(g, cols, frames, &mut buf[..n]);
+    vectorised(
+        #[inline(always)]
+        || col2im(g, cols, frames, &mut buf[..n]),
+    );
     merge_phases(g, &buf[..n], dx);
 }
 
@@ -964,6 +984,25 @@ mod tests {
             let e = rel_err(bias.grad(&go).unwrap(), bias.grad(&gt).unwrap());
             assert!(e < 1e-4, "{what}: bias gradient differs by {e}");
         }
+    }
+
+    /// Training batches keep about `CHUNK_PIXELS` columns per gemm; the acting step's 17
+    /// frames split into chunks of at most 3 frames at every layer, so both cores get work.
+    #[test]
+    fn chunks_are_large_for_training_and_many_for_acting() {
+        let layer = |side: usize| Geometry::new(32, [2 * side, 2 * side], [side, side], 4, 2, 1);
+        for (side, frames) in [(32, 1), (16, 4), (8, 16), (4, 64)] {
+            assert_eq!(layer(side).frames_per_chunk(512), frames, "{side} x {side}");
+        }
+        for side in [32, 16, 8, 4] {
+            let fpc = layer(side).frames_per_chunk(17);
+            assert!(
+                (1..=3).contains(&fpc),
+                "{side} x {side}: {fpc} frames per chunk"
+            );
+        }
+        assert_eq!(layer(4).frames_per_chunk(1), 1);
+        assert_eq!(layer(4).frames_per_chunk(0), 1);
     }
 
     #[test]

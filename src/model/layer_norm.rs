@@ -19,7 +19,8 @@
 //! own ops.
 
 use super::conv::{f32_data, on_flex_f32_with};
-use super::norm_act::{LANES, lane_sum, sigmoid, with_vector_pair};
+use super::norm_act::{lane_dot, lane_sum, sigmoid, with_vector_pair};
+use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -88,16 +89,23 @@ impl FusedLayerNorm for Flex {
             .zip(xs.par_chunks(per * d))
             .zip(stats.par_chunks_mut(per))
             .for_each(|((y, xs), stats)| {
-                for ((y, x), stat) in y.chunks_exact_mut(d).zip(xs.chunks_exact(d)).zip(stats) {
-                    let mean = lane_sum(x, |v| v) / d as f32;
-                    let var = lane_sum(x, |v| (v - mean) * (v - mean)) / d as f32;
-                    let rstd = (1.0 / (var as f64 + epsilon).sqrt()) as f32;
-                    *stat = (mean, rstd);
-                    for (((y, &x), &g), &b) in y.iter_mut().zip(x).zip(&gamma).zip(&beta) {
-                        let z = (x - mean) * rstd * g + b;
-                        *y = if silu { z * sigmoid(z) } else { z };
-                    }
-                }
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        for ((y, x), stat) in
+                            y.chunks_exact_mut(d).zip(xs.chunks_exact(d)).zip(stats)
+                        {
+                            let mean = lane_sum(x, |v| v) / d as f32;
+                            let var = lane_sum(x, |v| (v - mean) * (v - mean)) / d as f32;
+                            let rstd = (1.0 / (var as f64 + epsilon).sqrt()) as f32;
+                            *stat = (mean, rstd);
+                            for (((y, &x), &g), &b) in y.iter_mut().zip(x).zip(&gamma).zip(&beta) {
+                                let z = (x - mean) * rstd * g + b;
+                                *y = if silu { z * sigmoid(z) } else { z };
+                            }
+                        }
+                    },
+                )
             });
         let (mean, rstd): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         with_vector_pair(y, &x, mean, rstd)
@@ -132,36 +140,41 @@ impl FusedLayerNorm for Flex {
             .zip(dy.par_chunks(per * d))
             .zip(mean.par_chunks(per).zip(rstd.par_chunks(per)))
             .map(|(((dx, xs), dy), (mean, rstd))| {
-                let (mut dgamma, mut dbeta) = (vec![0f32; d], vec![0f32; d]);
-                let rows = dx.chunks_exact_mut(d).zip(xs.chunks_exact(d));
-                for (((dx, x), dy), (&m, &r)) in
-                    rows.zip(dy.chunks_exact(d)).zip(mean.iter().zip(rstd))
-                {
-                    // Pass 1: the gradient at the norm's output, dz, gives the parameter
-                    // gradients; g = γ dz goes into dx.
-                    let columns = dx.iter_mut().zip(x).zip(dy).zip(&gamma).zip(&beta);
-                    let params = dgamma.iter_mut().zip(dbeta.iter_mut());
-                    for (((((dx, &x), &dy), &g), &b), (dg, db)) in columns.zip(params) {
-                        let xhat = (x - m) * r;
-                        let dz = if silu {
-                            let z = xhat * g + b;
-                            let s = sigmoid(z);
-                            dy * s * (1.0 + z * (1.0 - s))
-                        } else {
-                            dy
-                        };
-                        *db += dz;
-                        *dg += dz * xhat;
-                        *dx = dz * g;
-                    }
-                    // Pass 2: dx = rstd (g - mean(g) - x̂ mean(g x̂)).
-                    let mean_g = lane_sum(dx, |v| v) / d as f32;
-                    let mean_gx = lane_dot(dx, x, |g, x| g * (x - m) * r) / d as f32;
-                    for (dx, &x) in dx.iter_mut().zip(x) {
-                        *dx = r * (*dx - mean_g - (x - m) * r * mean_gx);
-                    }
-                }
-                (dgamma, dbeta)
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        let (mut dgamma, mut dbeta) = (vec![0f32; d], vec![0f32; d]);
+                        let rows = dx.chunks_exact_mut(d).zip(xs.chunks_exact(d));
+                        for (((dx, x), dy), (&m, &r)) in
+                            rows.zip(dy.chunks_exact(d)).zip(mean.iter().zip(rstd))
+                        {
+                            // Pass 1: the gradient at the norm's output, dz, gives the parameter
+                            // gradients; g = γ dz goes into dx.
+                            let columns = dx.iter_mut().zip(x).zip(dy).zip(&gamma).zip(&beta);
+                            let params = dgamma.iter_mut().zip(dbeta.iter_mut());
+                            for (((((dx, &x), &dy), &g), &b), (dg, db)) in columns.zip(params) {
+                                let xhat = (x - m) * r;
+                                let dz = if silu {
+                                    let z = xhat * g + b;
+                                    let s = sigmoid(z);
+                                    dy * s * (1.0 + z * (1.0 - s))
+                                } else {
+                                    dy
+                                };
+                                *db += dz;
+                                *dg += dz * xhat;
+                                *dx = dz * g;
+                            }
+                            // Pass 2: dx = rstd (g - mean(g) - x̂ mean(g x̂)).
+                            let mean_g = lane_sum(dx, |v| v) / d as f32;
+                            let mean_gx = lane_dot(dx, x, |g, x| g * (x - m) * r) / d as f32;
+                            for (dx, &x) in dx.iter_mut().zip(x) {
+                                *dx = r * (*dx - mean_g - (x - m) * r * mean_gx);
+                            }
+                        }
+                        (dgamma, dbeta)
+                    },
+                )
             })
             .collect();
         let (mut dgamma, mut dbeta) = (vec![0f32; d], vec![0f32; d]);
@@ -171,22 +184,6 @@ impl FusedLayerNorm for Flex {
         }
         with_vector_pair(dx, &x, dgamma, dbeta)
     }
-}
-
-/// `Σ f(a_i, b_i)` in [`LANES`] interleaved accumulators (a fixed order).
-#[inline(always)]
-fn lane_dot<F: Fn(f32, f32) -> f32>(a: &[f32], b: &[f32], f: F) -> f32 {
-    let mut s = [0f32; LANES];
-    let whole = a.len() / LANES * LANES;
-    for (a, b) in a[..whole].chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
-        for i in 0..LANES {
-            s[i] += f(a[i], b[i]);
-        }
-    }
-    for (&a, &b) in a[whole..].iter().zip(&b[whole..]) {
-        s[0] += f(a, b);
-    }
-    s.iter().sum()
 }
 
 #[derive(Debug)]

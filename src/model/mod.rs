@@ -39,6 +39,7 @@ pub mod norm_act;
 pub mod object_vae;
 pub mod optim;
 pub mod param_ids;
+mod simd;
 pub mod stems;
 pub mod transformer;
 pub mod visual_vae;

@@ -19,6 +19,7 @@
 //! statistics on an autodiff device (a frozen layer), run burn's `silu(norm.forward(x))`.
 
 use super::conv::{f32_data, on_flex_f32_with};
+use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -80,7 +81,12 @@ impl FusedBatchNormSilu for Flex {
         let xs: &[f32] = x.storage();
         let stats: Vec<(f32, f32)> = (0..shape.channels)
             .into_par_iter()
-            .map(|c| shape.mean_variance(xs, c))
+            .map(|c| {
+                vectorised(
+                    #[inline(always)]
+                    || shape.mean_variance(xs, c),
+                )
+            })
             .collect();
         let (mean, variance): (Vec<f32>, Vec<f32>) = stats.into_iter().unzip();
         let y = shape.apply(xs, &gamma, &beta, &mean, &variance, epsilon);
@@ -111,44 +117,49 @@ impl FusedBatchNormSilu for Flex {
         let sums: Vec<(f32, f32)> = (0..shape.channels)
             .into_par_iter()
             .map(|c| {
-                let (scale, shift, rstd32) =
-                    affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
-                let m = mean[c];
-                // Pass 1: the gradient at the norm's output (into dx) and its two sums.
-                let (mut sum_dz, mut sum_dz_xhat) = (0f64, 0f64);
-                for range in shape.plane_ranges(c) {
-                    // SAFETY: each channel's planes are disjoint from every other channel's,
-                    // and `range` lies inside `dx` (same length as `xs`).
-                    let dz = unsafe { out.slice(range.clone()) };
-                    let [s0, s1] = lane_sums(
-                        dz,
-                        &xs[range.clone()],
-                        &dy[range],
-                        |d: &mut f32, x: f32, g: f32| {
-                            let z = x * scale + shift;
-                            let s = sigmoid(z);
-                            let v = g * s * (1.0 + z * (1.0 - s));
-                            *d = v;
-                            [v, v * (x - m) * rstd32]
-                        },
-                    );
-                    sum_dz += s0 as f64;
-                    sum_dz_xhat += s1 as f64;
-                }
-                // Pass 2: dx = γ rstd (dz - mean(dz) - x̂ mean(dz x̂)).
-                let count = shape.per_channel() as f64;
-                let (mean_dz, mean_dz_xhat) =
-                    ((sum_dz / count) as f32, (sum_dz_xhat / count) as f32);
-                let k = gamma[c] * rstd32;
-                for range in shape.plane_ranges(c) {
-                    // SAFETY: as above.
-                    let dz = unsafe { out.slice(range.clone()) };
-                    for (d, &x) in dz.iter_mut().zip(&xs[range]) {
-                        let xhat = (x - m) * rstd32;
-                        *d = k * (*d - mean_dz - xhat * mean_dz_xhat);
-                    }
-                }
-                (sum_dz_xhat as f32, sum_dz as f32)
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        let (scale, shift, rstd32) =
+                            affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
+                        let m = mean[c];
+                        // Pass 1: the gradient at the norm's output (into dx) and its two sums, a block
+                        // at a time: a map and then sums over what is still in L1 vectorise, where one
+                        // loop doing both did not.
+                        let (mut sum_dz, mut sum_dz_xhat) = (0f64, 0f64);
+                        for range in shape.plane_ranges(c) {
+                            // SAFETY: each channel's planes are disjoint from every other channel's,
+                            // and `range` lies inside `dx` (same length as `xs`).
+                            let dz = unsafe { out.slice(range.clone()) };
+                            let blocks = dz
+                                .chunks_mut(SUM_BLOCK)
+                                .zip(xs[range.clone()].chunks(SUM_BLOCK));
+                            for ((dz, xs), dy) in blocks.zip(dy[range].chunks(SUM_BLOCK)) {
+                                for ((d, &x), &g) in dz.iter_mut().zip(xs).zip(dy) {
+                                    let z = x * scale + shift;
+                                    let s = sigmoid(z);
+                                    *d = g * s * (1.0 + z * (1.0 - s));
+                                }
+                                sum_dz += lane_sum(dz, |v| v) as f64;
+                                sum_dz_xhat += lane_dot(dz, xs, |v, x| v * (x - m) * rstd32) as f64;
+                            }
+                        }
+                        // Pass 2: dx = γ rstd (dz - mean(dz) - x̂ mean(dz x̂)).
+                        let count = shape.per_channel() as f64;
+                        let (mean_dz, mean_dz_xhat) =
+                            ((sum_dz / count) as f32, (sum_dz_xhat / count) as f32);
+                        let k = gamma[c] * rstd32;
+                        for range in shape.plane_ranges(c) {
+                            // SAFETY: as above.
+                            let dz = unsafe { out.slice(range.clone()) };
+                            for (d, &x) in dz.iter_mut().zip(&xs[range]) {
+                                let xhat = (x - m) * rstd32;
+                                *d = k * (*d - mean_dz - xhat * mean_dz_xhat);
+                            }
+                        }
+                        (sum_dz_xhat as f32, sum_dz as f32)
+                    },
+                )
             })
             .collect();
         let (dgamma, dbeta): (Vec<f32>, Vec<f32>) = sums.into_iter().unzip();
@@ -397,35 +408,8 @@ pub(super) fn exp(x: f32) -> f32 {
 /// not reorder, so it would not vectorise.
 pub(super) const LANES: usize = 8;
 
-/// Runs `f` over `(dst, a, b)` element by element and sums the two values it returns, in
-/// [`LANES`] interleaved accumulators (a fixed order: the result is deterministic).
-#[inline(always)]
-fn lane_sums<F: Fn(&mut f32, f32, f32) -> [f32; 2]>(
-    dst: &mut [f32],
-    a: &[f32],
-    b: &[f32],
-    f: F,
-) -> [f32; 2] {
-    let (mut s0, mut s1) = ([0f32; LANES], [0f32; LANES]);
-    let whole = dst.len() / LANES * LANES;
-    for ((d, a), b) in dst[..whole]
-        .chunks_exact_mut(LANES)
-        .zip(a.chunks_exact(LANES))
-        .zip(b.chunks_exact(LANES))
-    {
-        for i in 0..LANES {
-            let [v0, v1] = f(&mut d[i], a[i], b[i]);
-            s0[i] += v0;
-            s1[i] += v1;
-        }
-    }
-    for i in whole..dst.len() {
-        let [v0, v1] = f(&mut dst[i], a[i], b[i]);
-        s0[0] += v0;
-        s1[0] += v1;
-    }
-    [s0.iter().sum(), s1.iter().sum()]
-}
+/// Elements per block where a loop writes values and then sums them (1 KiB, in L1).
+const SUM_BLOCK: usize = 256;
 
 /// Sums of `f(x)` over `xs` in [`LANES`] interleaved accumulators.
 #[inline(always)]
@@ -439,6 +423,22 @@ pub(super) fn lane_sum<F: Fn(f32) -> f32>(xs: &[f32], f: F) -> f32 {
     }
     for &x in &xs[whole..] {
         s[0] += f(x);
+    }
+    s.iter().sum()
+}
+
+/// `Σ f(a_i, b_i)` in [`LANES`] interleaved accumulators (a fixed order).
+#[inline(always)]
+pub(super) fn lane_dot<F: Fn(f32, f32) -> f32>(a: &[f32], b: &[f32], f: F) -> f32 {
+    let mut s = [0f32; LANES];
+    let whole = a.len() / LANES * LANES;
+    for (a, b) in a[..whole].chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
+        for i in 0..LANES {
+            s[i] += f(a[i], b[i]);
+        }
+    }
+    for (&a, &b) in a[whole..].iter().zip(&b[whole..]) {
+        s[0] += f(a, b);
     }
     s.iter().sum()
 }
@@ -488,6 +488,7 @@ impl Planes {
         self.batch * self.plane
     }
 
+    #[inline(always)]
     fn plane_ranges(&self, c: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
         let (channels, plane) = (self.channels, self.plane);
         (0..self.batch).map(move |b| {
@@ -497,18 +498,21 @@ impl Planes {
     }
 
     /// Mean and biased variance of channel `c` (two passes, f64 sums of f32 plane sums).
+    #[inline(always)]
     fn mean_variance(&self, xs: &[f32], c: usize) -> (f32, f32) {
         let count = self.per_channel() as f64;
-        let sum: f64 = self
-            .plane_ranges(c)
-            .map(|r| lane_sum(&xs[r], |x| x) as f64)
-            .sum();
+        // Plain loops rather than iterator sums: LLVM left those out of line, outside the
+        // AVX2 function (see `simd`).
+        let mut sum = 0f64;
+        for r in self.plane_ranges(c) {
+            sum += lane_sum(&xs[r], |x| x) as f64;
+        }
         let mean = sum / count;
         let m = mean as f32;
-        let squares: f64 = self
-            .plane_ranges(c)
-            .map(|r| lane_sum(&xs[r], |x| (x - m) * (x - m)) as f64)
-            .sum();
+        let mut squares = 0f64;
+        for r in self.plane_ranges(c) {
+            squares += lane_sum(&xs[r], |x| (x - m) * (x - m)) as f64;
+        }
         (m, (squares / count) as f32)
     }
 
@@ -527,15 +531,21 @@ impl Planes {
         let mut y = vec![0f32; xs.len()];
         let out = SendPtr(y.as_mut_ptr());
         (0..self.channels).into_par_iter().for_each(|c| {
-            let (scale, shift, _) = affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
-            for range in self.plane_ranges(c) {
-                // SAFETY: each channel's planes are disjoint and inside `y`.
-                let dst = unsafe { out.slice(range.clone()) };
-                for (d, &x) in dst.iter_mut().zip(&xs[range]) {
-                    let z = x * scale + shift;
-                    *d = z * sigmoid(z);
-                }
-            }
+            vectorised(
+                #[inline(always)]
+                || {
+                    let (scale, shift, _) =
+                        affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
+                    for range in self.plane_ranges(c) {
+                        // SAFETY: each channel's planes are disjoint and inside `y`.
+                        let dst = unsafe { out.slice(range.clone()) };
+                        for (d, &x) in dst.iter_mut().zip(&xs[range]) {
+                            let z = x * scale + shift;
+                            *d = z * sigmoid(z);
+                        }
+                    }
+                },
+            )
         });
         y
     }
