@@ -627,41 +627,47 @@ fn im2col(g: &Geometry, split: &[f32], frames: usize, cols: &mut [f32]) {
 
 /// Adds each tap of `cols` (laid out as [`im2col`] writes it) onto the input pixel it reads,
 /// in phase-split rows (`split`, zeroed by the caller; [`merge_phases`] turns it into frames).
-#[inline(always)]
+/// The one copy loop here with arithmetic, so the one that runs wider with AVX2.
 fn col2im(g: &Geometry, cols: &[f32], frames: usize, split: &mut [f32]) {
-    let (row_in, px) = (g.s * phase_len(g), g.out_pixels());
-    let row_len = frames * px;
-    for c in 0..g.c_in {
-        for kh in 0..g.k {
-            for kw in 0..g.k {
-                let tap = (c * g.k + kh) * g.k + kw;
-                let row = &cols[tap * row_len..(tap + 1) * row_len];
-                let valid = valid_columns(g, kw);
-                if valid.is_empty() {
-                    continue;
-                }
-                let (phase, shift) = tap_phase(g, kw);
-                let first = (valid.start as isize + shift).max(0) as usize;
-                for f in 0..frames {
-                    let plane = (f * g.c_in + c) * g.h;
-                    for oh in 0..g.ho {
-                        let ih = (oh * g.s + kh) as isize - g.p as isize;
-                        if ih < 0 || ih >= g.h as isize {
+    vectorised(
+        #[inline(always)]
+        || {
+            let (row_in, px) = (g.s * phase_len(g), g.out_pixels());
+            let row_len = frames * px;
+            for c in 0..g.c_in {
+                for kh in 0..g.k {
+                    for kw in 0..g.k {
+                        let tap = (c * g.k + kh) * g.k + kw;
+                        let row = &cols[tap * row_len..(tap + 1) * row_len];
+                        let valid = valid_columns(g, kw);
+                        if valid.is_empty() {
                             continue;
                         }
-                        let src = &row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
-                        let at = (plane + ih as usize) * row_in + phase * phase_len(g) + first;
-                        for (d, &v) in split[at..at + valid.len()]
-                            .iter_mut()
-                            .zip(&src[valid.clone()])
-                        {
-                            *d += v;
+                        let (phase, shift) = tap_phase(g, kw);
+                        let first = (valid.start as isize + shift).max(0) as usize;
+                        for f in 0..frames {
+                            let plane = (f * g.c_in + c) * g.h;
+                            for oh in 0..g.ho {
+                                let ih = (oh * g.s + kh) as isize - g.p as isize;
+                                if ih < 0 || ih >= g.h as isize {
+                                    continue;
+                                }
+                                let src = &row[f * px + oh * g.wo..f * px + (oh + 1) * g.wo];
+                                let at =
+                                    (plane + ih as usize) * row_in + phase * phase_len(g) + first;
+                                for (d, &v) in split[at..at + valid.len()]
+                                    .iter_mut()
+                                    .zip(&src[valid.clone()])
+                                {
+                                    *d += v;
+                                }
+                            }
                         }
                     }
                 }
             }
-        }
-    }
+        },
+    )
 }
 
 /// The frames' rows split into column phases for [`im2col`] (at stride 1, the frames
@@ -678,20 +684,13 @@ fn phases<'a>(g: &Geometry, x: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
 
 /// [`col2im`] of `cols` onto frames `dx` (zero on entry), through the phase-split `buf`.
 fn col2im_frames(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
-    // The scatter-add is the one loop here with arithmetic that runs wider with AVX2.
     if g.s == 1 {
-        return vectorised(
-            #[inline(always)]
-            || col2im(g, cols, frames, dx),
-        );
+        return col2im(g, cols, frames, dx);
     }
     let n = dx.len() / g.w * g.s * phase_len(g);
     buf.clear();
     buf.resize(n, 0.0);
-    vectorised(
-        #[inline(always)]
-        || col2im(g, cols, frames, &mut buf[..n]),
-    );
+    col2im(g, cols, frames, &mut buf[..n]);
     merge_phases(g, &buf[..n], dx);
 }
 

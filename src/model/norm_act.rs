@@ -123,13 +123,13 @@ impl FusedBatchNormSilu for Flex {
                         let (scale, shift, rstd32) =
                             affine(gamma[c], beta[c], mean[c], variance[c], epsilon);
                         let m = mean[c];
-                        // Pass 1: the gradient at the norm's output (into dx) and its two sums, a block
-                        // at a time: a map and then sums over what is still in L1 vectorise, where one
-                        // loop doing both did not.
+                        // Pass 1: the gradient at the norm's output (into dx) and its two
+                        // sums, a block at a time: a map and then sums over what is still in
+                        // L1 vectorise, where one loop doing both did not.
                         let (mut sum_dz, mut sum_dz_xhat) = (0f64, 0f64);
                         for range in shape.plane_ranges(c) {
-                            // SAFETY: each channel's planes are disjoint from every other channel's,
-                            // and `range` lies inside `dx` (same length as `xs`).
+                            // SAFETY: each channel's planes are disjoint from every other
+                            // channel's, and `range` lies inside `dx` (same length as `xs`).
                             let dz = unsafe { out.slice(range.clone()) };
                             let blocks = dz
                                 .chunks_mut(SUM_BLOCK)

@@ -92,11 +92,12 @@ mod tests {
         rows: LayerNorm,
     }
 
-    /// Two training steps; the losses and the parameters after them.
-    fn train() -> (Vec<f32>, Vec<TensorData>) {
+    /// A net and two input batches, drawn once: the device's random generator is shared with
+    /// the tests running beside this one, so each run drawing its own was not reproducible.
+    fn setup() -> (Net, Vec<Tensor<4>>) {
         let device = Device::flex().autodiff();
         device.seed(3);
-        let mut net = Net {
+        let net = Net {
             conv: Conv2dConfig::new([3, 8], [4, 4])
                 .with_stride([2, 2])
                 .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
@@ -108,12 +109,19 @@ mod tests {
                 .init(&device),
             rows: LayerNormConfig::new(26).init(&device),
         };
+        // 13 x 13 planes and 26-wide rows: every loop has a tail after its 8-wide lanes.
+        let batches = (0..2)
+            .map(|_| Tensor::random([5, 3, 26, 26], Distribution::Normal(0.0, 1.0), &device))
+            .collect();
+        (net, batches)
+    }
+
+    /// A training step per batch; the losses and the parameters after them.
+    fn train(mut net: Net, batches: &[Tensor<4>]) -> (Vec<f32>, Vec<TensorData>) {
         let mut optim = ClippedAdam::new(1e-2, 1e-5, 0.9, 0.999, 1000.0);
         let mut losses = Vec::new();
-        for _ in 0..2 {
-            // 13 x 13 planes and 26-wide rows: every loop has a tail after its 8-wide lanes.
-            let x = Tensor::<4>::random([5, 3, 26, 26], Distribution::Normal(0.0, 1.0), &device);
-            let h = norm_act::batch_norm_silu(&net.norm, conv::conv2d(&net.conv, x));
+        for x in batches {
+            let h = norm_act::batch_norm_silu(&net.norm, conv::conv2d(&net.conv, x.clone()));
             let r = conv::conv_transpose2d(&net.deconv, h).reshape([5 * 3 * 26, 26]);
             let z = layer_norm::layer_norm_silu(&net.rows, 1e-5, r);
             let p = activation::softmax(activation::silu(z.clone()));
@@ -133,8 +141,9 @@ mod tests {
     /// The AVX2 path and the baseline one give the same bits, forward, backward and in Adam.
     #[test]
     fn avx2_and_baseline_agree_bit_for_bit() {
-        let wide = train();
+        let (net, batches) = setup();
+        let wide = train(net.clone(), &batches);
         assert!(wide.0.iter().all(|l| l.is_finite()), "{:?}", wide.0);
-        assert_eq!(baseline_only(train), wide);
+        assert_eq!(baseline_only(|| train(net, &batches)), wide);
     }
 }
