@@ -19,7 +19,7 @@
 //! own ops.
 
 use super::conv::{f32_data, on_flex_f32_with};
-use super::norm_act::{lane_dot, lane_sum, sigmoid, with_vector_pair};
+use super::norm_act::{MIN_TASK_VALUES, lane_dot, lane_sum, sigmoid, with_vector_pair};
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -63,10 +63,14 @@ pub trait FusedLayerNorm: Backend {
 /// Most row blocks per call: the parameter gradients sum one partial per block.
 const MAX_BLOCKS: usize = 16;
 
-/// Rows per block for `rows` rows (at least 1): a function of the shape alone, so the split,
+/// Rows per block for `rows` rows of `d` values (at least 1, and at least
+/// [`MIN_TASK_VALUES`] values: the acting step's and the heads' inputs of tens of rows had
+/// been split into 16 blocks of a row or two): a function of the shape alone, so the split,
 /// and with it the summation order, does not depend on the thread count.
-fn block_rows(rows: usize) -> usize {
-    rows.div_ceil(MAX_BLOCKS).max(1)
+fn block_rows(rows: usize, d: usize) -> usize {
+    rows.div_ceil(MAX_BLOCKS)
+        .max(MIN_TASK_VALUES.div_ceil(d.max(1)))
+        .max(1)
 }
 
 impl FusedLayerNorm for Flex {
@@ -84,7 +88,7 @@ impl FusedLayerNorm for Flex {
         let rows = xs.len() / d.max(1);
         let mut y = vec![0f32; xs.len()];
         let mut stats = vec![(0f32, 0f32); rows];
-        let per = block_rows(rows);
+        let per = block_rows(rows, d);
         y.par_chunks_mut(per * d)
             .zip(xs.par_chunks(per * d))
             .zip(stats.par_chunks_mut(per))
@@ -132,7 +136,7 @@ impl FusedLayerNorm for Flex {
         let rows = xs.len() / d.max(1);
         let [mean, rstd] = [&mean, &rstd].map(|t| row_values(t, rows));
         let mut dx = vec![0f32; xs.len()];
-        let per = block_rows(rows);
+        let per = block_rows(rows, d);
         // Per block: (dgamma, dbeta) over its rows.
         let partial: Vec<(Vec<f32>, Vec<f32>)> = dx
             .par_chunks_mut(per * d)

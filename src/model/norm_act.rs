@@ -79,8 +79,8 @@ impl FusedBatchNormSilu for Flex {
         let x = f32_data(&x);
         let shape = Planes::of(&x);
         let xs: &[f32] = x.storage();
-        let stats: Vec<(f32, f32)> = (0..shape.channels)
-            .into_par_iter()
+        let stats: Vec<(f32, f32)> = shape
+            .channel_tasks()
             .map(|c| {
                 vectorised(
                     #[inline(always)]
@@ -114,8 +114,8 @@ impl FusedBatchNormSilu for Flex {
         let n = xs.len();
         let mut dx = vec![0f32; n];
         let out = SendPtr(dx.as_mut_ptr());
-        let sums: Vec<(f32, f32)> = (0..shape.channels)
-            .into_par_iter()
+        let sums: Vec<(f32, f32)> = shape
+            .channel_tasks()
             .map(|c| {
                 vectorised(
                     #[inline(always)]
@@ -459,6 +459,12 @@ impl SendPtr {
     }
 }
 
+/// Fewest values per parallel task of the normalisation kernels: handing work to the thread
+/// pool from outside it costs about 11 µs a call here (2-core EPYC, measured with a bare
+/// `par_chunks_mut`), more than normalising a few rows or one frame's small planes (the
+/// acting step). A single task runs on the calling thread.
+pub(super) const MIN_TASK_VALUES: usize = 1 << 14;
+
 /// An NCHW activation seen as `batch x channels` planes of `height x width`.
 #[derive(Clone, Copy)]
 struct Planes {
@@ -486,6 +492,13 @@ impl Planes {
 
     fn per_channel(&self) -> usize {
         self.batch * self.plane
+    }
+
+    /// The channel indices as parallel work, at least [`MIN_TASK_VALUES`] values a task.
+    /// Channels are computed alike whichever task takes them, so this changes no result.
+    fn channel_tasks(&self) -> impl IndexedParallelIterator<Item = usize> {
+        let min = MIN_TASK_VALUES.div_ceil(self.per_channel().max(1));
+        (0..self.channels).into_par_iter().with_min_len(min)
     }
 
     #[inline(always)]
@@ -530,7 +543,7 @@ impl Planes {
         assert_eq!(gamma.len(), self.channels, "gamma has the wrong length");
         let mut y = vec![0f32; xs.len()];
         let out = SendPtr(y.as_mut_ptr());
-        (0..self.channels).into_par_iter().for_each(|c| {
+        self.channel_tasks().for_each(|c| {
             vectorised(
                 #[inline(always)]
                 || {
