@@ -222,7 +222,8 @@ pub fn run_case(case: &BenchCase, opts: &BenchOptions) -> BenchResult {
         let mut last = Vec::new();
         for i in 0..opts.warmup + reps {
             let start = Instant::now();
-            let mut state = model.start_imagination(&context, context_actions.clone());
+            let mut state =
+                model.start_imagination(&context, context_actions.clone(), case.horizon);
             let mut step_times = Vec::with_capacity(case.horizon);
             for h in 0..case.horizon {
                 let step_start = Instant::now();

@@ -16,7 +16,7 @@
 //! model = next;
 //! // imagination, on the inference copy (no dropout, no graph):
 //! let frozen = model.valid();
-//! let mut state = frozen.start_imagination(&context_observation, context_actions);
+//! let mut state = frozen.start_imagination(&context_observation, context_actions, horizon);
 //! for _ in 0..horizon {
 //!     let features = frozen.state_features(&state);         // [batch, cfg.feature_dim()]
 //!     let actions = policy(features);                       // [batch] Int

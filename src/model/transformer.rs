@@ -265,18 +265,49 @@ pub struct KvCache {
     /// positions written.
     layers: Vec<Option<KeyValues>>,
     len: usize,
-    /// Whether to allocate room for `max_seq_len` steps (incremental use) or hold exactly the
-    /// steps of one pass (a full causal pass, where nothing follows).
-    preallocate: bool,
+    room: Room,
+}
+
+/// What a [`KvCache`] allocates on its first step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Room {
+    /// Buffers for the transformer's `max_seq_len` steps (incremental decoding).
+    MaxSeqLen,
+    /// Buffers for this many steps in all (incremental decoding of a known length).
+    Steps(usize),
+    /// No buffers: the keys and values of one full causal pass, where nothing follows.
+    OnePass,
 }
 
 impl KvCache {
-    /// An empty cache for a transformer with `num_layers` layers, for incremental decoding.
+    /// An empty cache for a transformer with `num_layers` layers, for incremental decoding of
+    /// up to the transformer's `max_seq_len` steps.
     pub fn new(num_layers: usize) -> Self {
         Self {
             layers: vec![None; num_layers],
             len: 0,
-            preallocate: true,
+            room: Room::MaxSeqLen,
+        }
+    }
+
+    /// An empty cache for incremental decoding of at most `steps` steps in all. Imagination
+    /// knows its length (context + horizon, 20 in the reference) and the buffers are zeroed
+    /// when allocated: sized for `max_seq_len` (64) they had been 400 MB per imagination of
+    /// 512 trajectories, most of it never written.
+    pub fn with_capacity(num_layers: usize, steps: usize) -> Self {
+        Self {
+            room: Room::Steps(steps),
+            ..Self::new(num_layers)
+        }
+    }
+
+    /// A cache for one causal pass over whole sequences with nothing appended after it
+    /// (training, the acting step): it holds that pass's keys and values as they are, with no
+    /// buffer to copy them into.
+    pub fn single_pass(num_layers: usize) -> Self {
+        Self {
+            room: Room::OnePass,
+            ..Self::new(num_layers)
         }
     }
 
@@ -307,18 +338,34 @@ impl KvCache {
                 .map(|kv| kv.map(|(k, v)| (k.detach(), v.detach())))
                 .collect(),
             len: self.len,
-            preallocate: self.preallocate,
+            room: self.room,
         }
     }
 
     /// Writes `k`, `v` of `t` new steps of one layer after the `len` held ones and returns the
-    /// keys and values of all `len + t` steps.
-    fn append(&mut self, layer: usize, k: Tensor<4>, v: Tensor<4>, capacity: usize) -> KeyValues {
+    /// keys and values of all `len + t` steps; `max_seq_len` is the room made where the cache
+    /// was not given a capacity.
+    fn append(
+        &mut self,
+        layer: usize,
+        k: Tensor<4>,
+        v: Tensor<4>,
+        max_seq_len: usize,
+    ) -> KeyValues {
         let [s, h, t, dk] = k.dims();
         let start = self.len;
+        let capacity = match self.room {
+            Room::Steps(steps) => steps,
+            Room::MaxSeqLen | Room::OnePass => max_seq_len,
+        };
+        assert!(
+            start + t <= capacity,
+            "the cache has room for {capacity} steps, {} are asked",
+            start + t
+        );
         let slot = &mut self.layers[layer];
         let (ck, cv) = match slot.take() {
-            None if !self.preallocate => (k, v),
+            None if self.room == Room::OnePass => (k, v),
             None => {
                 let device = k.device();
                 let empty = || Tensor::<4>::zeros([s, h, capacity, dk], &device);
@@ -366,11 +413,7 @@ impl SpatialTemporalTransformer {
     /// - `tokens`: `[batch, time, slots, d_model]`
     /// - output: `[batch, time, slots, d_model]`
     pub fn forward(&self, tokens: Tensor<4>) -> Tensor<4> {
-        let mut cache = KvCache {
-            preallocate: false,
-            ..KvCache::new(self.layers.len())
-        };
-        self.forward_cached(tokens, &mut cache)
+        self.forward_cached(tokens, &mut KvCache::single_pass(self.layers.len()))
     }
 
     /// A causal pass over `time` new steps that follow the steps held in `cache`; their keys and
@@ -501,10 +544,7 @@ mod tests {
         let full = model.forward(tokens.clone());
 
         let mut cache = KvCache::new(model.num_layers());
-        let mut parts = vec![model.forward_cached(tokens.clone().slice([0..2, 0..3]), &mut cache)];
-        for t in 3..7 {
-            parts.push(model.forward_cached(tokens.clone().slice([0..2, t..t + 1]), &mut cache));
-        }
+        let incremental = decode(&model, &tokens, 3, &mut cache);
         assert_eq!(cache.len(), 7);
         // Keys and values are kept per token stream (batch x slots), per head, per step.
         let (k, v) = cache.layer(1).unwrap();
@@ -513,7 +553,6 @@ mod tests {
         let buffer = cache.layers[1].as_ref().unwrap().0.dims();
         assert_eq!(buffer[2], model.max_seq_len);
         assert_eq!(v.dims(), [2 * 3, 4, 7, 4]);
-        let incremental = Tensor::cat(parts, 1);
         let diff = max_abs_diff(full.clone(), incremental);
         assert!(diff < 1e-4, "max abs diff {diff}");
 
@@ -531,5 +570,47 @@ mod tests {
         assert!(early < 1e-5, "causality broken: {early}");
         let late = max_abs_diff(full.slice([0..2, 5..7]), other.slice([0..2, 5..7]));
         assert!(late > 1e-3, "step 5 did not change the output");
+    }
+
+    /// `tokens` through `model` as decoding runs: the first `first` steps in one pass, then one
+    /// step at a time, all into `cache`; the outputs concatenated along time.
+    fn decode(
+        model: &SpatialTemporalTransformer,
+        tokens: &Tensor<4>,
+        first: usize,
+        cache: &mut KvCache,
+    ) -> Tensor<4> {
+        let [b, t, _, _] = tokens.dims();
+        let mut parts = vec![model.forward_cached(tokens.clone().slice([0..b, 0..first]), cache)];
+        for step in first..t {
+            let one = tokens.clone().slice([0..b, step..step + 1]);
+            parts.push(model.forward_cached(one, cache));
+        }
+        Tensor::cat(parts, 1)
+    }
+
+    #[test]
+    fn a_cache_sized_for_its_steps_decodes_the_same_and_refuses_more() {
+        let device = Device::flex();
+        device.seed(8);
+        let model = config().init(&device);
+        let tokens = Tensor::<4>::random([2, 6, 3, 16], Distribution::Normal(0.0, 1.0), &device);
+        let full = model.forward(tokens.clone());
+        let mut cache = KvCache::with_capacity(model.num_layers(), 6);
+        let incremental = decode(&model, &tokens, 2, &mut cache);
+        // Buffers of exactly the asked steps, not max_seq_len.
+        assert_eq!(cache.layers[0].as_ref().unwrap().0.dims()[2], 6);
+        let diff = max_abs_diff(full, incremental);
+        assert!(diff < 1e-4, "max abs diff {diff}");
+        let next = tokens.slice([0..2, 5..6]);
+        let more = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            model.forward_cached(next, &mut cache)
+        }));
+        let message = more.unwrap_err();
+        let text = message
+            .downcast_ref::<String>()
+            .cloned()
+            .unwrap_or_default();
+        assert!(text.contains("room for 6 steps, 7 are asked"), "{text}");
     }
 }

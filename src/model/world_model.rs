@@ -482,9 +482,19 @@ impl WorldModel {
             .forward_cached(self.tokens(latents, actions), cache)
     }
 
-    /// An empty cache for this model.
+    /// An empty cache for this model, with room for `max_seq_len` steps.
     pub fn empty_cache(&self) -> KvCache {
         KvCache::new(self.transformer.num_layers())
+    }
+
+    /// An empty cache with room for `steps` steps (see [`KvCache::with_capacity`]).
+    pub fn cache_with_capacity(&self, steps: usize) -> KvCache {
+        KvCache::with_capacity(self.transformer.num_layers(), steps)
+    }
+
+    /// A cache for one pass over whole sequences (see [`KvCache::single_pass`]).
+    pub fn single_pass_cache(&self) -> KvCache {
+        KvCache::single_pass(self.transformer.num_layers())
     }
 
     /// Object and visual parts of hidden states.
@@ -602,7 +612,7 @@ impl WorldModel {
             .as_ref()
             .zip(posterior.samples.visual.clone())
             .map(|(vae, z)| vae.decode(z));
-        let mut cache = self.empty_cache();
+        let mut cache = self.single_pass_cache();
         let hidden = self.observe(&posterior.samples, batch.actions.clone(), &mut cache);
         WorldModelOutput {
             priors: self.priors(hidden.clone()),
@@ -712,6 +722,7 @@ impl WorldModel {
 
     /// Starts imagination from real context steps: their posterior samples and actions fill the
     /// cache in one causal pass, and the prior of the last step gives the first imagined latents.
+    /// The cache has room for `horizon` imagined steps after the context.
     ///
     /// # Shapes
     /// - `context`: `[batch, context, ...]`
@@ -720,9 +731,10 @@ impl WorldModel {
         &self,
         context: &Observation,
         actions: Tensor<2, Int>,
+        horizon: usize,
     ) -> ImaginationState {
         let posterior = self.encode(context);
-        self.start_imagination_from_latents(&posterior.samples, actions)
+        self.start_imagination_from_latents(&posterior.samples, actions, horizon)
     }
 
     /// [`start_imagination`](Self::start_imagination) from given context latents.
@@ -733,10 +745,11 @@ impl WorldModel {
         &self,
         latents: &Latents,
         actions: Tensor<2, Int>,
+        horizon: usize,
     ) -> ImaginationState {
         let [b, t] = actions.dims();
         assert!(t > 0, "imagination needs at least one context step");
-        let mut cache = self.empty_cache();
+        let mut cache = self.cache_with_capacity(t + horizon);
         let hidden = self.observe(latents, actions, &mut cache);
         let [_, _, n, d] = hidden.dims();
         let last = hidden.slice([0..b, t - 1..t, 0..n, 0..d]);
@@ -954,7 +967,7 @@ pub(crate) mod tests {
                     .map(|f| f.slice([0..b, 0..3])),
             };
             let mut state =
-                model.start_imagination(&context, batch.actions.clone().slice([0..b, 0..3]));
+                model.start_imagination(&context, batch.actions.clone().slice([0..b, 0..3]), 1);
             assert_eq!(model.state_features(&state).dims(), [b, cfg.feature_dim()]);
             let step = model.imagine_step(
                 &mut state,
@@ -1014,7 +1027,7 @@ pub(crate) mod tests {
                 .map(|p| mode_one_hot(p).reshape([b, context, 20])),
         };
         let mut state =
-            model.start_imagination_from_latents(&context_latents, batch.actions.clone());
+            model.start_imagination_from_latents(&context_latents, batch.actions.clone(), horizon);
 
         let mut latents = vec![context_latents];
         let mut actions = vec![batch.actions.clone()];

@@ -291,8 +291,7 @@ impl Actor {
             }
         };
         let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
-        let mut cache = wm.empty_cache();
-        let hidden = wm.observe(&context, actions, &mut cache);
+        let hidden = wm.observe(&context, actions, &mut wm.single_pass_cache());
         let [_, t, slots, d] = hidden.dims();
         let last = hidden.slice([0..1, t - 1..t, 0..slots, 0..d]);
         let features = wm
@@ -368,7 +367,7 @@ pub fn imagine(
     let obs = to_observation(context, cfg, device);
     let actions =
         Tensor::<2, Int>::from_data(TensorData::new(context.actions.clone(), [n, c]), device);
-    let mut state = wm.start_imagination(&obs, actions);
+    let mut state = wm.start_imagination(&obs, actions, horizon);
     let mut features = vec![wm.state_features(&state)];
     let (mut acts, mut rewards, mut conts) = (Vec::new(), Vec::new(), Vec::new());
     let mut log_probs = Vec::new();
