@@ -32,6 +32,13 @@
 //! that did not vectorise (im2col was a tenth of a world-model update's samples in `perf`).
 //! Splitting each input row once into its even and odd columns makes every tap's read a
 //! contiguous run (`split_phases`); col2im adds into the split rows and interleaves them back.
+//!
+//! Why a gather path for narrow outputs: at the 8 x 8 and 4 x 4 layers those runs are 4 to 8
+//! values, and the copy calls cost more than the data. There each plane is zero-padded once
+//! and every tap gathers through an offset table (`im2col_small`, `col2im_small`; the same
+//! sums in the same order, tested bit for bit). One chunk of the 128 -> 256 layer, one thread
+//! (64 frames): im2col 4.2 -> 1.7 ms, col2im 3.0 -> 2.2 ms; 64 -> 128: 1.1 -> 0.6 ms and
+//! 0.85 -> 0.76 ms. At 16 values a run the general path is as fast, so it stays there.
 
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
@@ -694,6 +701,117 @@ fn col2im_frames(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, 
     merge_phases(g, &buf[..n], dx);
 }
 
+/// Output rows at most this wide take the gather path ([`im2col_small`], [`col2im_small`]).
+/// There the general path's row copies are a handful of values each (4 at the VAE's 4 x 4
+/// outputs), and the calls cost more than the data: im2col wrote 8 MB a chunk at 2.2 GB/s.
+const SMALL_WIDTH: usize = 8;
+
+/// Offsets into a frame-channel plane padded by `p` on every side ([`pad_planes`]) of the
+/// value each kernel tap reads for each output pixel: `[k * k][pixels]`, the same for every
+/// channel and frame. Every read is inside the padded plane, so no test is needed.
+fn tap_offsets(g: &Geometry) -> Vec<Vec<usize>> {
+    let wp = g.w + 2 * g.p;
+    (0..g.k * g.k)
+        .map(|tap| {
+            let (kh, kw) = (tap / g.k, tap % g.k);
+            (0..g.ho)
+                .flat_map(|oh| (0..g.wo).map(move |ow| (oh * g.s + kh) * wp + ow * g.s + kw))
+                .collect()
+        })
+        .collect()
+}
+
+/// Values in one padded `[h + 2p, w + 2p]` plane.
+fn padded_plane(g: &Geometry) -> usize {
+    (g.h + 2 * g.p) * (g.w + 2 * g.p)
+}
+
+/// Where row `row` of a `[h, w]` plane starts in its padded copy.
+fn padded_row(g: &Geometry, row: usize) -> usize {
+    (row + g.p) * (g.w + 2 * g.p) + g.p
+}
+
+/// Each `[h, w]` plane of `x` copied into a zeroed `[h + 2p, w + 2p]` plane, in `buf`.
+fn pad_planes<'a>(g: &Geometry, x: &[f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
+    let plane = padded_plane(g);
+    buf.clear();
+    buf.resize(x.len() / (g.h * g.w) * plane, 0.0);
+    for (src, dst) in x.chunks_exact(g.h * g.w).zip(buf.chunks_exact_mut(plane)) {
+        for (row, line) in src.chunks_exact(g.w).enumerate() {
+            let at = padded_row(g, row);
+            dst[at..at + g.w].copy_from_slice(line);
+        }
+    }
+    buf
+}
+
+/// [`im2col`] for narrow outputs: every tap gathers its values from the padded planes.
+fn im2col_small(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32], buf: &mut Vec<f32>) {
+    let padded = pad_planes(g, x, buf);
+    let offsets = tap_offsets(g);
+    let (plane, px) = (padded_plane(g), g.out_pixels());
+    let row_len = frames * px;
+    for c in 0..g.c_in {
+        for (kk, at) in offsets.iter().enumerate() {
+            let tap = c * g.k * g.k + kk;
+            let row = &mut cols[tap * row_len..(tap + 1) * row_len];
+            for (f, dst) in row.chunks_exact_mut(px).enumerate() {
+                let src = &padded[(f * g.c_in + c) * plane..(f * g.c_in + c + 1) * plane];
+                for (d, &i) in dst.iter_mut().zip(at) {
+                    *d = src[i];
+                }
+            }
+        }
+    }
+}
+
+/// [`col2im_frames`] for narrow outputs: every tap adds its values into padded planes (in the
+/// same tap order as [`col2im`], so each pixel's sum is the same), which are then cut back
+/// into `dx`.
+fn col2im_small(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
+    let offsets = tap_offsets(g);
+    let (plane, px) = (padded_plane(g), g.out_pixels());
+    let row_len = frames * px;
+    buf.clear();
+    buf.resize(frames * g.c_in * plane, 0.0);
+    for c in 0..g.c_in {
+        for (kk, at) in offsets.iter().enumerate() {
+            let tap = c * g.k * g.k + kk;
+            let row = &cols[tap * row_len..(tap + 1) * row_len];
+            for (f, src) in row.chunks_exact(px).enumerate() {
+                let dst = &mut buf[(f * g.c_in + c) * plane..(f * g.c_in + c + 1) * plane];
+                for (&v, &i) in src.iter().zip(at) {
+                    dst[i] += v;
+                }
+            }
+        }
+    }
+    for (src, dst) in buf.chunks_exact(plane).zip(dx.chunks_exact_mut(g.h * g.w)) {
+        for (row, line) in dst.chunks_exact_mut(g.w).enumerate() {
+            let at = padded_row(g, row);
+            line.copy_from_slice(&src[at..at + g.w]);
+        }
+    }
+}
+
+/// `cols` = im2col of the chunk's frames `x`, by whichever path suits the geometry.
+fn fill_cols(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32], buf: &mut Vec<f32>) {
+    if g.wo <= SMALL_WIDTH {
+        im2col_small(g, x, frames, cols, buf);
+    } else {
+        im2col(g, phases(g, x, buf), frames, cols);
+    }
+}
+
+/// `dx` (zero on entry) = col2im of `cols`, by whichever path suits the geometry.
+fn add_cols(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
+    if g.wo <= SMALL_WIDTH {
+        col2im_small(g, cols, frames, buf, dx);
+    } else {
+        col2im_frames(g, cols, frames, buf, dx);
+    }
+}
+
 /// `[frames, c_out, pixels]` to `[c_out, frames * pixels]`, so a chunk of frames is one matrix.
 fn gather_channels(dy: &[f32], frames: usize, c_out: usize, px: usize, out: &mut [f32]) {
     for f in 0..frames {
@@ -729,27 +847,71 @@ fn gemm_rm(
     rhs_rs: usize,
     rhs_cs: usize,
 ) {
-    assert!(dst.len() >= m * n);
+    let dst = Strided {
+        data: dst,
+        rs: n,
+        cs: 1,
+    };
+    let (lhs, rhs) = (
+        Operand {
+            data: lhs,
+            rs: lhs_rs,
+            cs: lhs_cs,
+        },
+        Operand {
+            data: rhs,
+            rs: rhs_rs,
+            cs: rhs_cs,
+        },
+    );
+    gemm_strided(m, n, k, dst, accumulate, lhs, rhs);
+}
+
+/// A matrix in a slice: element `(i, j)` at `i * rs + j * cs`.
+struct Strided<'a> {
+    data: &'a mut [f32],
+    rs: usize,
+    cs: usize,
+}
+
+/// [`Strided`], read only.
+struct Operand<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+/// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]` for any strides, on this thread.
+fn gemm_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: Strided,
+    accumulate: bool,
+    lhs: Operand,
+    rhs: Operand,
+) {
     // SAFETY: every index the product reads or writes is inside the slices: `lhs` holds
-    // (m - 1) lhs_rs + (k - 1) lhs_cs, `rhs` (k - 1) rhs_rs + (n - 1) rhs_cs, `dst` m x n
-    // row-major; callers size them so (checked below).
-    assert!(lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
-    assert!(rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
+    // (m - 1) rs + (k - 1) cs, `rhs` (k - 1) rs + (n - 1) cs, `dst` (m - 1) rs + (n - 1) cs
+    // (checked here).
+    assert!(dst.data.len() > (m - 1) * dst.rs + (n - 1) * dst.cs);
+    assert!(lhs.data.len() > (m - 1) * lhs.rs + (k - 1) * lhs.cs);
+    assert!(rhs.data.len() > (k - 1) * rhs.rs + (n - 1) * rhs.cs);
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
+            dst.data.as_mut_ptr(),
+            dst.cs as isize,
+            dst.rs as isize,
             accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
             1.0,
             1.0,
             false,
@@ -788,7 +950,7 @@ fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -
             |(cols, out, split), (y, x)| {
                 let frames = y.len() / (c_out * px);
                 let n = frames * px;
-                im2col(&g, phases(&g, x, split), frames, cols);
+                fill_cols(&g, x, frames, cols, split);
                 // Y [c_out, n] = W [c_out, taps] · cols [taps, n]
                 gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
                 scatter_channels(&out[..c_out * n], frames, c_out, px, y);
@@ -833,7 +995,7 @@ fn input_grad(
                 gather_channels(dy, frames, c_out, px, gathered);
                 // cols [taps, n] = Wᵀ [taps, c_out] · dY [c_out, n]
                 gemm_rm(taps, n, c_out, cols, false, wt, 1, taps, gathered, n, 1);
-                col2im_frames(&g, &cols[..taps * n], frames, split, dx);
+                add_cols(&g, &cols[..taps * n], frames, split, dx);
             },
         );
     FlexTensor::from_data(TensorData::new(dx, [b, c_in, height, width]))
@@ -862,6 +1024,7 @@ fn weight_grad(
     let partial: Vec<Vec<f32>> = (0..chunks.div_ceil(per_group))
         .into_par_iter()
         .map(|group| {
+            // dW column-major (`acc[tap * c_out + o]`), see the comment at the product.
             let mut acc = vec![0f32; c_out * taps];
             let mut gathered = vec![0f32; c_out * fpc * px];
             let mut cols = vec![0f32; taps * fpc * px];
@@ -872,16 +1035,41 @@ fn weight_grad(
                 let frames = dy.len() / (c_out * px);
                 let n = frames * px;
                 gather_channels(dy, frames, c_out, px, &mut gathered);
-                im2col(&g, phases(&g, x, &mut split), frames, &mut cols);
-                // dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps]
-                gemm_rm(c_out, taps, n, &mut acc, true, &gathered, n, 1, &cols, 1, n);
+                fill_cols(&g, x, frames, &mut cols, &mut split);
+                // dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps], into a column-major
+                // dW: gemm then keeps dY as its left operand and packs it, where a row-major
+                // dW had it transpose the problem and pack cols, 8 to 16 times larger. One
+                // 64-frame chunk, one thread: 59 -> 81 GFLOP/s at 32 -> 64, 73 -> 91 at
+                // 64 -> 128, 25 -> 38 at the first layer; the same bits.
+                let dst = Strided {
+                    data: &mut acc,
+                    rs: 1,
+                    cs: c_out,
+                };
+                let lhs = Operand {
+                    data: &gathered,
+                    rs: n,
+                    cs: 1,
+                };
+                let rhs = Operand {
+                    data: &cols,
+                    rs: 1,
+                    cs: n,
+                };
+                gemm_strided(c_out, taps, n, dst, true, lhs, rhs);
             }
             acc
         })
         .collect();
-    let mut dw = vec![0f32; c_out * taps];
+    let mut sum = vec![0f32; c_out * taps];
     for p in partial {
-        dw.iter_mut().zip(p).for_each(|(x, y)| *x += y);
+        sum.iter_mut().zip(p).for_each(|(x, y)| *x += y);
+    }
+    let mut dw = vec![0f32; c_out * taps];
+    for (tap, column) in sum.chunks_exact(c_out).enumerate() {
+        for (o, &v) in column.iter().enumerate() {
+            dw[o * taps + tap] = v;
+        }
     }
     FlexTensor::from_data(TensorData::new(dw, [c_out, c_in, k, k]))
 }
@@ -932,9 +1120,12 @@ mod tests {
     }
 
     /// The VAE's shape (k 4, s 2, p 1), odd and even sides, batch 1 and a batch that spans
-    /// several chunks, and other kernels and strides.
-    const CASES: [Case; 7] = [
+    /// several chunks, and other kernels and strides; outputs narrow enough for the gather
+    /// path (`SMALL_WIDTH`) and wider ones.
+    const CASES: [Case; 9] = [
         case(1, 3, 8, [16, 16], 4, 2, 1, false),
+        case(2, 3, 4, [20, 23], 4, 2, 1, false),
+        case(1, 2, 3, [12, 13], 3, 1, 1, true),
         case(9, 8, 16, [8, 8], 4, 2, 1, true),
         case(70, 4, 8, [4, 4], 4, 2, 1, false),
         case(2, 3, 5, [7, 9], 4, 2, 1, true),
@@ -982,6 +1173,37 @@ mod tests {
         if let Some(bias) = bias {
             let e = rel_err(bias.grad(&go).unwrap(), bias.grad(&gt).unwrap());
             assert!(e < 1e-4, "{what}: bias gradient differs by {e}");
+        }
+    }
+
+    /// The gather path for narrow outputs computes the same bits as the general one, for
+    /// even and odd sides, strides 1 to 3 and paddings 0 to 2.
+    #[test]
+    fn narrow_im2col_and_col2im_match_the_general_path_bit_for_bit() {
+        for (c_in, [h, w], k, s, p) in [
+            (3, [8, 8], 4, 2, 1),
+            (2, [7, 9], 4, 2, 1),
+            (2, [11, 10], 6, 3, 2),
+            (3, [5, 6], 3, 2, 0),
+            (2, [6, 5], 3, 1, 1),
+        ] {
+            let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+            let g = Geometry::new(c_in, [h, w], [ho, wo], k, s, p);
+            let frames = 3;
+            let x: Vec<f32> = (0..frames * c_in * h * w)
+                .map(|i| ((i * 37) % 101) as f32 / 7.0 - 6.0)
+                .collect();
+            let n = g.taps() * frames * g.out_pixels();
+            let (mut general, mut narrow) = (vec![0f32; n], vec![1f32; n]);
+            let mut buf = Vec::new();
+            im2col(&g, phases(&g, &x, &mut buf), frames, &mut general);
+            im2col_small(&g, &x, frames, &mut narrow, &mut buf);
+            assert_eq!(general, narrow, "im2col at {h}x{w}, k {k}, s {s}, p {p}");
+            let cols: Vec<f32> = (0..n).map(|i| ((i * 53) % 97) as f32 / 9.0 - 5.0).collect();
+            let (mut general, mut narrow) = (vec![0f32; x.len()], vec![0f32; x.len()]);
+            col2im_frames(&g, &cols, frames, &mut buf, &mut general);
+            col2im_small(&g, &cols, frames, &mut buf, &mut narrow);
+            assert_eq!(general, narrow, "col2im at {h}x{w}, k {k}, s {s}, p {p}");
         }
     }
 
