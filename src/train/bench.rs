@@ -1,6 +1,8 @@
 //! `octorm bench train-step`: the amortised train step exactly as the training loop runs it
 //! ([`train_step`](super::train_step) on a replay of random steps), per part and in total, and
-//! the policy's sample step, in the shape of the paper's runtime table.
+//! the policy's sample step, in the shape of the paper's runtime table. The sample step is
+//! timed twice: with the case's acting context (re-encoding it every step, as the reference)
+//! and with cached posteriors (one frame encoded a step).
 //!
 //! One amortised step is one world-model update plus `1 / imagine_every` of an imagination and
 //! of its `imagine_every` actor-critic updates: the mean over whole schedule cycles.
@@ -17,9 +19,9 @@ use rand_chacha::ChaCha8Rng;
 use super::checkpoint::Meta;
 use super::{Actor, settings, single_observation, train_step};
 use crate::agent::Agent;
-use crate::config::{Config, Modules};
+use crate::config::{ActingContext, Config, Modules, TrainSection};
 use crate::env::ActionSpace;
-use crate::model::WorldModelOptimizer;
+use crate::model::{WorldModel, WorldModelOptimizer};
 use crate::replay::{ReplayBuffer, Transition};
 
 /// One configuration to time: the paper's model on a synthetic replay.
@@ -227,15 +229,49 @@ pub fn run_case(
     }
 
     // The policy's sample step as acting runs it: the acting context through the world model,
-    // then the actor.
+    // then the actor; with the configured context (the reference's re-encoding by default)
+    // and with cached posteriors, which encode one frame a step.
     let wm_v = wm.valid();
     let agent_v = Agent {
         nets: agent.nets.valid(),
         ..Agent::new(agent.config.clone(), device)
     };
-    let mut actor = Actor::new(t.env_context, t.acting_context);
-    let mut policy_ms = Vec::new();
-    let mut act_rng = ChaCha8Rng::seed_from_u64(3);
+    let policy = |mode| time_policy(&wm_v, &agent_v, t, mode, warmup, reps, device);
+    let policy_ms = policy(t.acting_context);
+    let cached_ms = if t.acting_context == ActingContext::Cached {
+        policy_ms
+    } else {
+        policy(ActingContext::Cached)
+    };
+    let amortised = median(cycle_ms);
+    Ok(TrainStepResult {
+        case: case.name,
+        parts: vec![
+            ("world_model_update", median(wm_ms)),
+            ("imagination", median(imagine_ms)),
+            ("actor_critic_update", median(ac_ms)),
+            ("amortised_train_step", amortised),
+            ("policy_sample_step", policy_ms),
+            ("policy_sample_step_cached", cached_ms),
+        ],
+    })
+}
+
+/// The median of at least [`POLICY_STEPS`] timed policy steps with acting context `mode`,
+/// after `warmup` untimed ones and a full context, on random frames and object features.
+fn time_policy(
+    wm: &WorldModel,
+    agent: &Agent,
+    t: &TrainSection,
+    mode: ActingContext,
+    warmup: usize,
+    reps: usize,
+    device: &Device,
+) -> f64 {
+    let wm_cfg = wm.config();
+    let mut actor = Actor::new(t.env_context, mode);
+    let mut ms = Vec::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
     let side = wm_cfg.image_size;
     let k = if wm_cfg.modules.has_objects() {
         wm_cfg.num_objects
@@ -246,39 +282,27 @@ pub fn run_case(
     // (as many as `reps`) swung by 30 % between runs.
     for i in 0..(t.env_context + 4 + warmup + reps.max(POLICY_STEPS)) {
         let perceived = super::Perceived {
-            frame: (0..side * side * 3)
-                .map(|_| act_rng.random::<u8>())
-                .collect(),
+            frame: (0..side * side * 3).map(|_| rng.random::<u8>()).collect(),
             objects: (0..k * wm_cfg.obj_dim)
-                .map(|_| act_rng.random::<f32>() - 0.5)
+                .map(|_| rng.random::<f32>() - 0.5)
                 .collect(),
             presence: vec![true; k],
         };
-        let obs = single_observation(&perceived, &wm_cfg, device);
+        let obs = single_observation(&perceived, wm_cfg, device);
         let start = Instant::now();
         // An episode's first step is a NOOP, as in training: the actor needs a history.
         let (action, latents) = if i == 0 {
             (0, None)
         } else {
-            actor.act(&wm_v, &agent_v, &obs, &mut act_rng, false)
+            actor.act(wm, agent, &obs, &mut rng, false)
         };
-        let ms = start.elapsed().as_secs_f64() * 1e3;
-        actor.record(&wm_v, obs, latents, action as i64);
+        let elapsed = start.elapsed().as_secs_f64() * 1e3;
+        actor.record(wm, obs, latents, action as i64);
         if i >= t.env_context + 4 + warmup {
-            policy_ms.push(ms);
+            ms.push(elapsed);
         }
     }
-    let amortised = median(cycle_ms);
-    Ok(TrainStepResult {
-        case: case.name,
-        parts: vec![
-            ("world_model_update", median(wm_ms)),
-            ("imagination", median(imagine_ms)),
-            ("actor_critic_update", median(ac_ms)),
-            ("amortised_train_step", amortised),
-            ("policy_sample_step", median(policy_ms)),
-        ],
-    })
+    median(ms)
 }
 
 /// Runs the named cases (`"all"`: every case but `small`) and writes each case's figures and
@@ -362,7 +386,8 @@ mod tests {
                 "imagination",
                 "actor_critic_update",
                 "amortised_train_step",
-                "policy_sample_step"
+                "policy_sample_step",
+                "policy_sample_step_cached"
             ]
         );
         assert!(r[0].parts.iter().all(|p| p.1 > 0.0), "{:?}", r[0].parts);
