@@ -212,6 +212,10 @@ pub struct TrainStepBenchArgs {
     /// Untimed cycles first.
     #[arg(long, default_value_t = 1)]
     pub warmup: usize,
+    /// Time only the policy sample steps (on the untrained model: the same work), skipping the
+    /// train step's minutes.
+    #[arg(long)]
+    pub policy_only: bool,
     /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,

@@ -38,6 +38,7 @@ pub fn train_step(args: TrainStepBenchArgs) -> anyhow::Result<ExitCode> {
         &device,
         args.warmup,
         args.reps,
+        args.policy_only,
         &mut std::io::stdout().lock(),
     )?;
     Ok(ExitCode::SUCCESS)

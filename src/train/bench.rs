@@ -159,13 +159,15 @@ fn random_replay(c: &Config, obj_dim: usize, actions: usize, steps: usize) -> Re
 /// Timed policy sample steps, at least.
 const POLICY_STEPS: usize = 30;
 
-/// Times one case: `warmup` untimed and `reps` timed schedule cycles, and `reps` (at least
-/// [`POLICY_STEPS`]) policy steps after filling the acting context.
+/// Times one case: `warmup` untimed and `reps` timed schedule cycles (none with
+/// `policy_only`), and `reps` (at least [`POLICY_STEPS`]) policy steps after filling the acting
+/// context.
 pub fn run_case(
     case: &TrainStepCase,
     device: &Device,
     warmup: usize,
     reps: usize,
+    policy_only: bool,
 ) -> anyhow::Result<TrainStepResult> {
     let c = &case.config;
     let t = &c.train;
@@ -193,7 +195,8 @@ pub fn run_case(
     let n = t.imagine_every.max(1);
     let (mut wm_ms, mut imagine_ms, mut ac_ms, mut cycle_ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for cycle in 0..warmup + reps.max(1) {
+    let cycles = if policy_only { 0 } else { warmup + reps.max(1) };
+    for cycle in 0..cycles {
         let mut total = [0f64; 3];
         let started = Instant::now();
         for _ in 0..n {
@@ -243,17 +246,21 @@ pub fn run_case(
     } else {
         policy(ActingContext::Cached)
     };
-    let amortised = median(cycle_ms);
-    Ok(TrainStepResult {
-        case: case.name,
-        parts: vec![
+    let mut parts = if policy_only {
+        Vec::new()
+    } else {
+        vec![
             ("world_model_update", median(wm_ms)),
             ("imagination", median(imagine_ms)),
             ("actor_critic_update", median(ac_ms)),
-            ("amortised_train_step", amortised),
-            ("policy_sample_step", policy_ms),
-            ("policy_sample_step_cached", cached_ms),
-        ],
+            ("amortised_train_step", median(cycle_ms)),
+        ]
+    };
+    parts.push(("policy_sample_step", policy_ms));
+    parts.push(("policy_sample_step_cached", cached_ms));
+    Ok(TrainStepResult {
+        case: case.name,
+        parts,
     })
 }
 
@@ -305,13 +312,15 @@ fn time_policy(
     median(ms)
 }
 
-/// Runs the named cases (`"all"`: every case but `small`) and writes each case's figures and
-/// then a `part,<case>,...` table in milliseconds to `out`.
+/// Runs the named cases (`"all"`: every case but `small`), all parts or with `policy_only`
+/// the policy sample steps alone, and writes each case's figures and then a
+/// `part,<case>,...` table in milliseconds to `out`.
 pub fn run(
     names: &[String],
     device: &Device,
     warmup: usize,
     reps: usize,
+    policy_only: bool,
     out: &mut impl Write,
 ) -> anyhow::Result<Vec<TrainStepResult>> {
     let all = cases();
@@ -349,7 +358,7 @@ pub fn run(
             t.env_context,
             reps.max(1)
         )?;
-        let r = run_case(case, device, warmup, reps)?;
+        let r = run_case(case, device, warmup, reps, policy_only)?;
         for (part, ms) in &r.parts {
             writeln!(out, "#   {part}: {ms:.1} ms")?;
         }
@@ -377,7 +386,7 @@ mod tests {
     #[test]
     fn the_small_case_times_every_part_and_unknown_names_are_refused() {
         let mut out = Vec::new();
-        let r = run(&["small".into()], &Device::flex(), 0, 1, &mut out).unwrap();
+        let r = run(&["small".into()], &Device::flex(), 0, 1, false, &mut out).unwrap();
         let parts: Vec<&str> = r[0].parts.iter().map(|p| p.0).collect();
         assert_eq!(
             parts,
@@ -393,7 +402,33 @@ mod tests {
         assert!(r[0].parts.iter().all(|p| p.1 > 0.0), "{:?}", r[0].parts);
         let text = String::from_utf8(out).unwrap();
         assert!(text.contains("part,small"), "{text}");
-        assert!(run(&["nope".into()], &Device::flex(), 0, 1, &mut Vec::new()).is_err());
+        assert!(
+            run(
+                &["nope".into()],
+                &Device::flex(),
+                0,
+                1,
+                false,
+                &mut Vec::new()
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn policy_only_times_the_sample_steps_alone() {
+        let r = run(
+            &["small".into()],
+            &Device::flex(),
+            0,
+            1,
+            true,
+            &mut Vec::new(),
+        )
+        .unwrap();
+        let parts: Vec<&str> = r[0].parts.iter().map(|p| p.0).collect();
+        assert_eq!(parts, ["policy_sample_step", "policy_sample_step_cached"]);
+        assert!(r[0].parts.iter().all(|p| p.1 > 0.0), "{:?}", r[0].parts);
     }
 
     #[test]
