@@ -68,6 +68,7 @@ import argparse
 import ast
 import collections
 import functools
+import importlib.machinery
 import random
 import statistics
 import sys
@@ -350,6 +351,9 @@ def main():
     except ImportError:
         stub = types.ModuleType("tqdm")
         stub.tqdm = lambda it=None, *a, **k: it
+        # torch 2.16 probes optional modules with importlib.util.find_spec, which raises on a
+        # module in sys.modules whose __spec__ is None ("tqdm.__spec__ is None").
+        stub.__spec__ = importlib.machinery.ModuleSpec("tqdm", None)
         sys.modules["tqdm"] = stub
     # Its constructors build CUDA GradScalers, which warn (deprecated; no CUDA) before fp32() replaces them.
     warnings.filterwarnings("ignore", message=r".*GradScaler.*")
