@@ -180,30 +180,71 @@ pub fn run_case(
     device.seed(0);
     let train_device = device.clone().autodiff();
     let mut wm = wm_cfg.init(&train_device);
-    let mut wm_optim = WorldModelOptimizer::new(&wm_cfg);
-    let mut agent = Agent::new(agent_cfg.clone(), &train_device);
+    let mut agent = Agent::new(agent_cfg, &train_device);
+    let mut parts = Vec::new();
+    if !policy_only {
+        (wm, parts) = time_schedule(case, wm, &mut agent, device, warmup, reps)?;
+    }
+
+    // The policy's sample step as acting runs it: the acting context through the world model,
+    // then the actor; with the configured context (the reference's re-encoding by default)
+    // and with cached posteriors, which encode one frame a step.
+    let wm_v = wm.valid();
+    let agent_v = Agent {
+        nets: agent.nets.valid(),
+        ..Agent::new(agent.config.clone(), device)
+    };
+    let policy = |mode| time_policy(&wm_v, &agent_v, t, mode, warmup, reps, device);
+    let policy_ms = policy(t.acting_context);
+    let cached_ms = if t.acting_context == ActingContext::Cached {
+        policy_ms
+    } else {
+        policy(ActingContext::Cached)
+    };
+    parts.push(("policy_sample_step", policy_ms));
+    parts.push(("policy_sample_step_cached", cached_ms));
+    Ok(TrainStepResult {
+        case: case.name,
+        parts,
+    })
+}
+
+/// `warmup` untimed and `reps` timed schedule cycles of [`train_step`] (per
+/// `train.imagine_every` world-model updates, one imagination and that many actor-critic
+/// updates) on a replay of random steps; returns the trained world model and the parts'
+/// medians in milliseconds.
+fn time_schedule(
+    case: &TrainStepCase,
+    mut wm: WorldModel,
+    agent: &mut Agent,
+    device: &Device,
+    warmup: usize,
+    reps: usize,
+) -> anyhow::Result<(WorldModel, Vec<(&'static str, f64)>)> {
+    let c = &case.config;
+    let t = &c.train;
+    let mut wm_optim = WorldModelOptimizer::new(wm.config());
     let steps = (t.batch_length * 4).max(1000);
     let replay = random_replay(c, case.obj_dim, case.actions, steps);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut meta = Meta::fresh(
         String::new(),
-        wm_cfg.clone(),
-        agent_cfg,
+        wm.config().clone(),
+        agent.config.clone(),
         agent.normalizer.clone(),
         rng.clone(),
     );
     let n = t.imagine_every.max(1);
     let (mut wm_ms, mut imagine_ms, mut ac_ms, mut cycle_ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let cycles = if policy_only { 0 } else { warmup + reps.max(1) };
-    for cycle in 0..cycles {
+    for cycle in 0..warmup + reps.max(1) {
         let mut total = [0f64; 3];
         let started = Instant::now();
         for _ in 0..n {
             let (w, report) = train_step(
                 wm,
                 &mut wm_optim,
-                &mut agent,
+                agent,
                 &replay,
                 &mut rng,
                 t,
@@ -230,38 +271,15 @@ pub fn run_case(
             ac_ms.push(total[2] * 1e3 / n as f64);
         }
     }
-
-    // The policy's sample step as acting runs it: the acting context through the world model,
-    // then the actor; with the configured context (the reference's re-encoding by default)
-    // and with cached posteriors, which encode one frame a step.
-    let wm_v = wm.valid();
-    let agent_v = Agent {
-        nets: agent.nets.valid(),
-        ..Agent::new(agent.config.clone(), device)
-    };
-    let policy = |mode| time_policy(&wm_v, &agent_v, t, mode, warmup, reps, device);
-    let policy_ms = policy(t.acting_context);
-    let cached_ms = if t.acting_context == ActingContext::Cached {
-        policy_ms
-    } else {
-        policy(ActingContext::Cached)
-    };
-    let mut parts = if policy_only {
-        Vec::new()
-    } else {
+    Ok((
+        wm,
         vec![
             ("world_model_update", median(wm_ms)),
             ("imagination", median(imagine_ms)),
             ("actor_critic_update", median(ac_ms)),
             ("amortised_train_step", median(cycle_ms)),
-        ]
-    };
-    parts.push(("policy_sample_step", policy_ms));
-    parts.push(("policy_sample_step_cached", cached_ms));
-    Ok(TrainStepResult {
-        case: case.name,
-        parts,
-    })
+        ],
+    ))
 }
 
 /// The median of at least [`POLICY_STEPS`] timed policy steps with acting context `mode`,
@@ -345,7 +363,7 @@ pub fn run(
         let t = &case.config.train;
         writeln!(
             out,
-            "# {}: {}; world model {}x{}, imagination {} x {}x{} every {} updates after {} context steps; acting context {}; {} timed cycles (median ms)",
+            "# {}: {}; world model {}x{}, imagination {} x {}x{} every {} updates after {} context steps; acting context {}; {} (median ms)",
             case.name,
             case.description,
             t.batch_size,
@@ -356,7 +374,11 @@ pub fn run(
             t.imagine_every,
             t.imagine_context,
             t.env_context,
-            reps.max(1)
+            if policy_only {
+                "policy sample steps only".to_string()
+            } else {
+                format!("{} timed cycles", reps.max(1))
+            }
         )?;
         let r = run_case(case, device, warmup, reps, policy_only)?;
         for (part, ms) in &r.parts {
@@ -417,18 +439,16 @@ mod tests {
 
     #[test]
     fn policy_only_times_the_sample_steps_alone() {
-        let r = run(
-            &["small".into()],
-            &Device::flex(),
-            0,
-            1,
-            true,
-            &mut Vec::new(),
-        )
-        .unwrap();
+        let mut out = Vec::new();
+        let r = run(&["small".into()], &Device::flex(), 0, 1, true, &mut out).unwrap();
         let parts: Vec<&str> = r[0].parts.iter().map(|p| p.0).collect();
         assert_eq!(parts, ["policy_sample_step", "policy_sample_step_cached"]);
         assert!(r[0].parts.iter().all(|p| p.1 > 0.0), "{:?}", r[0].parts);
+        let text = String::from_utf8(out).unwrap();
+        assert!(
+            text.contains("; policy sample steps only (median ms)"),
+            "{text}"
+        );
     }
 
     #[test]
