@@ -16,4 +16,17 @@ if [ ! -d "${XDG_RUNTIME_DIR:-}" ]; then
   export XDG_RUNTIME_DIR
   trap 'rm -rf "$XDG_RUNTIME_DIR"' EXIT
 fi
-cargo test --locked --features bridge,wgpu "$@"
+# Built first and timed apart from the run, so a slow CI run says which half was slow.
+start=$SECONDS
+build_args=()
+for arg in "$@"; do
+  [ "$arg" = "--" ] && break
+  build_args+=("$arg")
+done
+cargo test --locked --features bridge,wgpu --no-run "${build_args[@]}"
+echo "test build: $((SECONDS - start)) s"
+start=$SECONDS
+status=0
+cargo test --locked --features bridge,wgpu "$@" || status=$?
+echo "tests: $((SECONDS - start)) s"
+exit "$status"
