@@ -551,12 +551,15 @@ mod tests {
     fn noop_draws_stay_in_range() {
         let mut e = env("pong");
         let mut seen = std::collections::BTreeSet::new();
-        for seed in 0..200 {
+        // Each seeded reset reloads the ROM (about a third of a second in a test build), so 100
+        // seeds rather than more.
+        for seed in 0..100 {
             e.reset(Some(seed)).unwrap();
             assert!((1..=30).contains(&e.episode_frames), "{}", e.episode_frames);
             seen.insert(e.episode_frames);
         }
-        // 200 uniform draws from 30 values: all but a handful appear.
+        // 100 uniform draws from 30 values: 29 distinct on average, fewer than 25 about once
+        // in 10,000 seed sets (simulated).
         assert!(
             seen.len() >= 25,
             "only {} distinct no-op counts",
