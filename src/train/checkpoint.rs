@@ -665,6 +665,12 @@ mod tests {
     /// as a resumed process builds them) take the step the originals take, bit for bit.
     #[test]
     fn a_reloaded_optimiser_continues_its_moments() {
+        // Three steps with the same dropout masks and samples, drawn after the same seed.
+        if !crate::alone_in_a_process(
+            "train::checkpoint::tests::a_reloaded_optimiser_continues_its_moments",
+        ) {
+            return;
+        }
         let device = Device::flex().autodiff();
         device.seed(4);
         let cfg = tiny_config(ModuleSelection::Objects);
