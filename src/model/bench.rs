@@ -6,7 +6,7 @@
 use std::io::Write;
 use std::time::Instant;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
 
 use super::config::{ModuleSelection, WorldModelConfig};
@@ -186,6 +186,22 @@ fn random_batch(case: &BenchCase, device: &Device) -> WorldModelBatch {
     }
 }
 
+/// Draws every parameter of `module` now. burn initialises a parameter on its first use, so
+/// in a fresh model the first forward pass also drew the initial weights (in `perf`, burn's
+/// per-element sampler was 6 % of a one-step `bench world-model target-both-k2`; that first
+/// step took 0.3-1.1 s less with this, in two alternated pairs), which a bench with
+/// `--warmup 0` timed as part of its first step. The PyTorch reference initialises at
+/// construction, outside its timing.
+pub fn materialize_params<M: Module>(module: &M) {
+    struct Touch;
+    impl ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
+    module.visit(&mut Touch);
+}
+
 /// Times one case.
 pub fn run_case(case: &BenchCase, opts: &BenchOptions) -> BenchResult {
     let device = opts.device.clone();
@@ -193,6 +209,7 @@ pub fn run_case(case: &BenchCase, opts: &BenchOptions) -> BenchResult {
     let train_device = device.clone().autodiff();
     let reps = opts.reps.max(1);
     let mut model = case.config.init(&train_device);
+    materialize_params(&model);
     let mut parts = Vec::new();
 
     if opts.parts != BenchParts::Imagine {

@@ -21,6 +21,7 @@ use super::{Actor, settings, single_observation, train_step};
 use crate::agent::Agent;
 use crate::config::{ActingContext, Config, Modules, TrainSection};
 use crate::env::ActionSpace;
+use crate::model::bench::materialize_params;
 use crate::model::{WorldModel, WorldModelOptimizer};
 use crate::replay::{ReplayBuffer, Transition};
 
@@ -181,6 +182,8 @@ pub fn run_case(
     let train_device = device.clone().autodiff();
     let mut wm = wm_cfg.init(&train_device);
     let mut agent = Agent::new(agent_cfg, &train_device);
+    materialize_params(&wm);
+    materialize_params(&agent.nets);
     let mut parts = Vec::new();
     if !policy_only {
         (wm, parts) = time_schedule(case, wm, &mut agent, device, warmup, reps)?;
