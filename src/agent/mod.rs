@@ -14,6 +14,7 @@ use burn::tensor::{Device, Int, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::model::layers::Mlp;
+use crate::model::linear::linear;
 use crate::model::losses::TwoHot;
 use crate::model::optim::ClippedAdam;
 use policy::PolicyKind;
@@ -167,7 +168,7 @@ impl Head {
     /// - `x`: `[..., feature_dim]`
     /// - output: `[..., outputs]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.out.forward(self.body.forward(x))
+        linear(&self.out, self.body.forward(x))
     }
 }
 

@@ -324,16 +324,17 @@ impl<B: Backend + GemmConv, C: CheckpointStrategy> GemmConv for Autodiff<B, C> {
     }
 }
 
-/// The backward of the gradient kernels themselves: octorm never takes second-order gradients,
-/// so reaching it is a bug to report rather than a silently wrong zero.
+/// The backward of the gradient kernels themselves (here and in `model::linear`): octorm never
+/// takes second-order gradients, so reaching it is a bug to report rather than a silently wrong
+/// zero.
 #[derive(Debug)]
-struct SecondOrder;
+pub(crate) struct SecondOrder;
 
-impl<B: Backend> Backward<B, 2> for SecondOrder {
+impl<B: Backend, const N: usize> Backward<B, N> for SecondOrder {
     type State = ();
 
-    fn backward(self, _: Ops<Self::State, 2>, _: &mut Gradients, _: &mut Checkpointer) {
-        panic!("second-order gradients of the gemm convolution kernels are not implemented");
+    fn backward(self, _: Ops<Self::State, N>, _: &mut Gradients, _: &mut Checkpointer) {
+        panic!("second-order gradients of octorm's gemm kernels are not implemented");
     }
 }
 

@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::latent::unimix_log_probs;
 use super::layers::FeedForward;
+use super::linear::linear;
 use super::transformer::{AttentionBlock, AttentionBlockConfig};
 
 /// Sizes of the per-object prior head.
@@ -55,7 +56,7 @@ impl ObjectPriorHead {
     /// - output: `[batch, time, objects, categoricals, classes]` (log-probabilities)
     pub fn forward(&self, hidden: Tensor<4>) -> Tensor<5> {
         let [b, t, k, _] = hidden.dims();
-        let logits = self.logits.forward(self.ffn.forward(hidden));
+        let logits = linear(&self.logits, self.ffn.forward(hidden));
         unimix_log_probs(
             logits.reshape([b, t, k, self.categoricals, self.classes]),
             self.unimix,
@@ -103,7 +104,7 @@ impl VisualPriorHead {
     /// - output: `[batch, time, categoricals, classes]` (log-probabilities)
     pub fn forward(&self, hidden: Tensor<3>) -> Tensor<4> {
         let [b, t, _] = hidden.dims();
-        let logits = self.logits.forward(hidden);
+        let logits = linear(&self.logits, hidden);
         unimix_log_probs(
             logits.reshape([b, t, self.categoricals, self.classes]),
             self.unimix,
@@ -168,6 +169,6 @@ impl QueryHead {
         let query = self.query.val().reshape([1, 1, d]).expand([b * t, 1, d]);
         let tokens = Tensor::cat(vec![query, hidden.reshape([b * t, n, d])], 1);
         let own = self.block.forward_leading(tokens, 1).reshape([b, t, d]);
-        self.out.forward(own)
+        linear(&self.out, own)
     }
 }

@@ -7,6 +7,7 @@ use burn::tensor::Tensor;
 
 use super::activation::silu;
 use super::layer_norm::{layer_norm, layer_norm_silu};
+use super::linear::linear;
 
 /// LayerNorm epsilon of the reference's attention and feed-forward blocks.
 pub const BLOCK_NORM_EPS: f64 = 1e-6;
@@ -40,7 +41,7 @@ impl LinearNormSilu {
     /// - `x`: `[..., d_input]`
     /// - output: `[..., d_output]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        layer_norm_silu(&self.norm, NORM_EPS, self.linear.forward(x))
+        layer_norm_silu(&self.norm, NORM_EPS, linear(&self.linear, x))
     }
 }
 
@@ -101,7 +102,7 @@ impl FeedForward {
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let y = self
             .dropout
-            .forward(self.w2.forward(silu(self.w1.forward(x.clone()))));
+            .forward(linear(&self.w2, silu(linear(&self.w1, x.clone()))));
         layer_norm(&self.norm, BLOCK_NORM_EPS, x + y)
     }
 }

@@ -34,6 +34,7 @@ pub mod heads;
 pub mod latent;
 pub mod layer_norm;
 pub mod layers;
+pub mod linear;
 pub mod losses;
 pub mod norm_act;
 pub mod object_vae;

@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::latent::unimix_log_probs;
 use super::layers::{FeedForward, Mlp};
+use super::linear::linear;
 
 /// Sizes of the object VAE.
 #[derive(Debug, Clone, PartialEq)]
@@ -80,7 +81,7 @@ impl ObjectVae {
             self.obj_dim
         );
         let embed = self.posterior_ffn.forward(self.encoder.forward(objects));
-        let logits = self.posterior_logits.forward(embed);
+        let logits = linear(&self.posterior_logits, embed);
         unimix_log_probs(
             logits.reshape([b, t, k, self.categoricals, self.classes]),
             self.unimix,
@@ -93,7 +94,7 @@ impl ObjectVae {
     /// - `latents`: `[batch, time, objects, categoricals * classes]`
     /// - output: `[batch, time, objects, obj_dim]`
     pub fn decode(&self, latents: Tensor<4>) -> Tensor<4> {
-        self.decoder_out.forward(self.decoder.forward(latents))
+        linear(&self.decoder_out, self.decoder.forward(latents))
     }
 }
 

@@ -6,6 +6,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::layer_norm::{layer_norm, layer_norm_silu};
 use super::layers::NORM_EPS;
+use super::linear::linear;
 
 /// Sizes of one token stem.
 #[derive(Debug, Clone, PartialEq)]
@@ -61,8 +62,8 @@ impl TokenStem {
         let x = layer_norm_silu(
             &self.norm1,
             NORM_EPS,
-            self.linear1.forward(latent_and_action),
+            linear(&self.linear1, latent_and_action),
         );
-        layer_norm(&self.norm2, NORM_EPS, self.linear2.forward(x))
+        layer_norm(&self.norm2, NORM_EPS, linear(&self.linear2, x))
     }
 }

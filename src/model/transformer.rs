@@ -16,6 +16,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::activation::softmax;
 use super::layer_norm::layer_norm;
 use super::layers::{BLOCK_NORM_EPS, FeedForward};
+use super::linear::linear;
 
 /// Added to attention scores of masked positions; far below any real score, yet finite so that
 /// a fully masked row could never turn into NaN.
@@ -134,7 +135,7 @@ impl AttentionBlock {
         );
         let h = self.num_heads;
         let split = |t: Tensor<3>| t.reshape([s, l, h, d / h]).swap_dims(1, 2);
-        let mut qkv = self.qkv.forward(x).chunk(3, 2);
+        let mut qkv = linear(&self.qkv, x).chunk(3, 2);
         let v = split(qkv.pop().unwrap());
         let k = split(qkv.pop().unwrap());
         let q = split(qkv.pop().unwrap());
@@ -164,7 +165,7 @@ impl AttentionBlock {
         }
         let weights = self.attn_dropout.forward(softmax(scores));
         let context = weights.matmul(v).swap_dims(1, 2).reshape([s, l, h * dk]);
-        let y = self.out_dropout.forward(self.out.forward(context));
+        let y = self.out_dropout.forward(linear(&self.out, context));
         self.ffn
             .forward(layer_norm(&self.norm, BLOCK_NORM_EPS, residual + y))
     }

@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::error::ModelError;
 use super::latent::unimix_log_probs;
+use super::linear::linear;
 use super::norm_act::batch_norm_silu;
 
 /// Sizes of the visual VAE.
@@ -173,7 +174,7 @@ impl VisualVae {
             x = batch_norm_silu(norm, super::conv::conv2d(conv, x));
         }
         let flat = self.last_channels * self.final_width * self.final_width;
-        let logits = self.posterior_logits.forward(x.reshape([b * t, flat]));
+        let logits = linear(&self.posterior_logits, x.reshape([b * t, flat]));
         unimix_log_probs(
             logits.reshape([b, t, self.categoricals, self.classes]),
             self.unimix,
@@ -188,10 +189,7 @@ impl VisualVae {
     pub fn decode(&self, latents: Tensor<3>) -> Tensor<5> {
         let [b, t, _] = latents.dims();
         let fw = self.final_width;
-        let x = self
-            .decoder_in
-            .forward(latents)
-            .reshape([b * t, self.last_channels, fw, fw]);
+        let x = linear(&self.decoder_in, latents).reshape([b * t, self.last_channels, fw, fw]);
         let mut x = batch_norm_silu(&self.decoder_in_norm, x);
         for (conv, norm) in self.decoder_convs.iter().zip(&self.decoder_norms) {
             x = batch_norm_silu(norm, super::conv::conv_transpose2d(conv, x));
