@@ -848,11 +848,7 @@ fn gemm_rm(
     rhs_rs: usize,
     rhs_cs: usize,
 ) {
-    let dst = Strided {
-        data: dst,
-        rs: n,
-        cs: 1,
-    };
+    let dst = Strided::new(dst, n, 1);
     let (lhs, rhs) = (
         Operand {
             data: lhs,
@@ -865,25 +861,93 @@ fn gemm_rm(
             cs: rhs_cs,
         },
     );
-    gemm_strided(m, n, k, dst, accumulate, lhs, rhs);
+    gemm_strided(m, n, k, dst, accumulate, lhs, rhs, gemm::Parallelism::None);
 }
 
-/// A matrix in a slice: element `(i, j)` at `i * rs + j * cs`.
-struct Strided<'a> {
-    data: &'a mut [f32],
+/// The matrix a gemm writes: `len` floats at `ptr` borrowed for `'a`, element `(i, j)` at
+/// `i * rs + j * cs`.
+pub(crate) struct Strided<'a> {
+    ptr: *mut f32,
+    len: usize,
+    /// Whether the floats are initialised, so that the gemm may read them (accumulate).
+    init: bool,
     rs: usize,
     cs: usize,
+    _borrow: std::marker::PhantomData<&'a mut [f32]>,
 }
 
-/// [`Strided`], read only.
-struct Operand<'a> {
+impl<'a> Strided<'a> {
+    pub(crate) fn new(data: &'a mut [f32], rs: usize, cs: usize) -> Self {
+        Self {
+            ptr: data.as_mut_ptr(),
+            len: data.len(),
+            init: true,
+            rs,
+            cs,
+            _borrow: std::marker::PhantomData,
+        }
+    }
+
+    /// The spare capacity of `v`: written, never read, so an output needs no zeroing first.
+    /// `v`'s length is unchanged; the caller sets it once the gemm has written.
+    pub(crate) fn spare(v: &'a mut Vec<f32>, rs: usize, cs: usize) -> Self {
+        let spare = v.spare_capacity_mut();
+        Self {
+            ptr: spare.as_mut_ptr().cast(),
+            len: spare.len(),
+            init: false,
+            rs,
+            cs,
+            _borrow: std::marker::PhantomData,
+        }
+    }
+
+    fn holds(&self, rows: usize, cols: usize) -> bool {
+        holds(self.len, self.rs, self.cs, rows, cols)
+    }
+}
+
+/// A matrix a gemm reads, in a slice: element `(i, j)` at `i * rs + j * cs`.
+#[derive(Clone, Copy)]
+pub(crate) struct Operand<'a> {
     data: &'a [f32],
     rs: usize,
     cs: usize,
 }
 
-/// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]` for any strides, on this thread.
-fn gemm_strided(
+impl<'a> Operand<'a> {
+    /// Row-major with rows of `len`.
+    pub(crate) fn rows(data: &'a [f32], len: usize) -> Self {
+        Self {
+            data,
+            rs: len,
+            cs: 1,
+        }
+    }
+
+    /// The transpose of a row-major matrix with rows of `len`.
+    pub(crate) fn columns(data: &'a [f32], len: usize) -> Self {
+        Self {
+            data,
+            rs: 1,
+            cs: len,
+        }
+    }
+
+    fn holds(&self, rows: usize, cols: usize) -> bool {
+        holds(self.data.len(), self.rs, self.cs, rows, cols)
+    }
+}
+
+/// Whether a `rows x cols` matrix with strides `rs`, `cs` fits in `len` floats (an empty one
+/// reads nothing).
+fn holds(len: usize, rs: usize, cs: usize, rows: usize, cols: usize) -> bool {
+    rows == 0 || cols == 0 || len > (rows - 1) * rs + (cols - 1) * cs
+}
+
+/// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]` for any strides.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_strided(
     m: usize,
     n: usize,
     k: usize,
@@ -891,19 +955,21 @@ fn gemm_strided(
     accumulate: bool,
     lhs: Operand,
     rhs: Operand,
+    parallelism: gemm::Parallelism,
 ) {
-    // SAFETY: every index the product reads or writes is inside the slices: `lhs` holds
-    // (m - 1) rs + (k - 1) cs, `rhs` (k - 1) rs + (n - 1) cs, `dst` (m - 1) rs + (n - 1) cs
-    // (checked here).
-    assert!(dst.data.len() > (m - 1) * dst.rs + (n - 1) * dst.cs);
-    assert!(lhs.data.len() > (m - 1) * lhs.rs + (k - 1) * lhs.cs);
-    assert!(rhs.data.len() > (k - 1) * rhs.rs + (n - 1) * rhs.cs);
+    assert!(dst.holds(m, n) && lhs.holds(m, k) && rhs.holds(k, n));
+    assert!(
+        dst.init || !accumulate,
+        "a gemm accumulating onto unwritten memory"
+    );
+    // SAFETY: every index the product reads or writes is inside the buffers (checked above),
+    // `dst` is borrowed mutably for its lifetime, and it is read only where initialised.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.data.as_mut_ptr(),
+            dst.ptr,
             dst.cs as isize,
             dst.rs as isize,
             accumulate,
@@ -918,7 +984,7 @@ fn gemm_strided(
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            parallelism,
         );
     }
 }
@@ -1042,11 +1108,7 @@ fn weight_grad(
                 // dW had it transpose the problem and pack cols, 8 to 16 times larger. One
                 // 64-frame chunk, one thread: 59 -> 81 GFLOP/s at 32 -> 64, 73 -> 91 at
                 // 64 -> 128, 25 -> 38 at the first layer; the same bits.
-                let dst = Strided {
-                    data: &mut acc,
-                    rs: 1,
-                    cs: c_out,
-                };
+                let dst = Strided::new(&mut acc, 1, c_out);
                 let lhs = Operand {
                     data: &gathered,
                     rs: n,
@@ -1057,7 +1119,7 @@ fn weight_grad(
                     rs: 1,
                     cs: n,
                 };
-                gemm_strided(c_out, taps, n, dst, true, lhs, rhs);
+                gemm_strided(c_out, taps, n, dst, true, lhs, rhs, gemm::Parallelism::None);
             }
             acc
         })

@@ -24,7 +24,7 @@
 //! parameters, initialisation and checkpoints are unchanged; other backends and dtypes run
 //! `Linear::forward`.
 
-use super::conv::{SecondOrder, f32_data, on_flex_f32_with};
+use super::conv::{Operand, SecondOrder, Strided, f32_data, gemm_strided, on_flex_f32_with};
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -95,8 +95,8 @@ impl FusedLinear for Flex {
             d_in,
             d_out,
             None,
-            Mat::rows(g.storage(), d_out),
-            Mat::columns(w.storage(), d_out),
+            Operand::rows(g.storage(), d_out),
+            Operand::columns(w.storage(), d_out),
         );
         FlexTensor::from_data(TensorData::new(dx, [rows, d_in]))
     }
@@ -113,8 +113,8 @@ impl FusedLinear for Flex {
             d_out,
             rows,
             None,
-            Mat::columns(x.storage(), d_in),
-            Mat::rows(g.storage(), d_out),
+            Operand::columns(x.storage(), d_in),
+            Operand::rows(g.storage(), d_out),
         );
         FlexTensor::from_data(TensorData::new(dw, [d_in, d_out]))
     }
@@ -140,8 +140,8 @@ fn flex_forward(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) 
         d_out,
         d_in,
         bias.as_ref().map(|b| b.storage::<f32>()),
-        Mat::rows(x.storage(), d_in),
-        Mat::rows(w.storage(), d_out),
+        Operand::rows(x.storage(), d_in),
+        Operand::rows(w.storage(), d_out),
     );
     FlexTensor::from_data(TensorData::new(y, [rows, d_out]))
 }
@@ -160,18 +160,11 @@ impl<B: Backend + FusedLinear> Backward<B, 3> for LinearBackward {
     ) {
         let [node_x, node_w, node_b] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
-        let (x_state, w_state) = ops.state;
-        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-        let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(w_state);
         if let Some(node) = node_b {
             grads.register::<B>(node.id, B::fused_linear_bias_grad(grad.clone()));
         }
-        if let Some(node) = node_x {
-            grads.register::<B>(node.id, B::fused_linear_input_grad(weight, grad.clone()));
-        }
-        if let Some(node) = node_w {
-            grads.register::<B>(node.id, B::fused_linear_weight_grad(x, grad));
-        }
+        let nodes = [node_x.map(|n| n.id), node_w.map(|n| n.id)];
+        input_and_weight_grads::<B>(nodes, ops.state, grad, grads, checkpointer);
     }
 }
 
@@ -187,17 +180,28 @@ impl<B: Backend + FusedLinear> Backward<B, 2> for LinearNoBiasBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_x, node_w] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
-        let (x_state, w_state) = ops.state;
-        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-        let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(w_state);
-        if let Some(node) = node_x {
-            grads.register::<B>(node.id, B::fused_linear_input_grad(weight, grad.clone()));
-        }
-        if let Some(node) = node_w {
-            grads.register::<B>(node.id, B::fused_linear_weight_grad(x, grad));
-        }
+        let nodes = ops.parents.map(|p| p.map(|n| n.id));
+        input_and_weight_grads::<B>(nodes, ops.state, grad, grads, checkpointer);
+    }
+}
+
+/// Registers the gradients of a linear's input and weight (those tracked, `[x, weight]`) from
+/// the gradient of its output and the checkpointed input and weight.
+fn input_and_weight_grads<B: Backend + FusedLinear>(
+    [node_x, node_w]: [Option<NodeId>; 2],
+    (x_state, w_state): (NodeId, NodeId),
+    grad: FloatTensor<B>,
+    grads: &mut Gradients,
+    checkpointer: &mut Checkpointer,
+) {
+    let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+    let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(w_state);
+    if let Some(id) = node_x {
+        grads.register::<B>(id, B::fused_linear_input_grad(weight, grad.clone()));
+    }
+    if let Some(id) = node_w {
+        grads.register::<B>(id, B::fused_linear_weight_grad(x, grad));
     }
 }
 
@@ -329,39 +333,6 @@ fn dims2(t: &FlexTensor) -> [usize; 2] {
     [s[0], s[1]]
 }
 
-/// A matrix read from a slice: element `(i, j)` at `i * rs + j * cs`.
-#[derive(Clone, Copy)]
-struct Mat<'a> {
-    data: &'a [f32],
-    rs: usize,
-    cs: usize,
-}
-
-impl<'a> Mat<'a> {
-    /// Row-major with rows of `len`.
-    fn rows(data: &'a [f32], len: usize) -> Self {
-        Self {
-            data,
-            rs: len,
-            cs: 1,
-        }
-    }
-
-    /// The transpose of a row-major matrix with rows of `len`.
-    fn columns(data: &'a [f32], len: usize) -> Self {
-        Self {
-            data,
-            rs: 1,
-            cs: len,
-        }
-    }
-
-    /// Whether element `(r - 1, c - 1)` is inside the slice.
-    fn holds(&self, r: usize, c: usize) -> bool {
-        r == 0 || c == 0 || self.data.len() > (r - 1) * self.rs + (c - 1) * self.cs
-    }
-}
-
 /// `init + lhs [m, k] · rhs [k, n]` into a new row-major `[m, n]`, where `init` is a row added to
 /// every row of the product (the bias) or nothing.
 fn product(
@@ -369,30 +340,22 @@ fn product(
     n: usize,
     k: usize,
     init: Option<&[f32]>,
-    lhs: Mat<'_>,
-    rhs: Mat<'_>,
+    lhs: Operand<'_>,
+    rhs: Operand<'_>,
 ) -> Vec<f32> {
-    assert!(
-        lhs.holds(m, k) && rhs.holds(k, n),
-        "a gemm operand is too short"
-    );
     let len = m * n;
     let mut y: Vec<f32> = Vec::with_capacity(len);
-    let accumulate = match init {
-        Some(row) => {
-            assert_eq!(
-                row.len(),
-                n,
-                "the bias has {} values for {n} outputs",
-                row.len()
-            );
-            for _ in 0..m {
-                y.extend_from_slice(row);
-            }
-            true
+    if let Some(row) = init {
+        assert_eq!(
+            row.len(),
+            n,
+            "the bias has {} values for {n} outputs",
+            row.len()
+        );
+        for _ in 0..m {
+            y.extend_from_slice(row);
         }
-        None => false,
-    };
+    }
     if k == 0 {
         y.resize(len, 0.0);
         return y;
@@ -402,33 +365,16 @@ fn product(
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: `y` has capacity for the `m x n` output, which the gemm writes in full (and reads
-    // only when `accumulate`, where all of it was written above); the operands hold every index
-    // it reads (asserted above).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            y.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-        y.set_len(len);
-    }
+    let accumulate = init.is_some();
+    let dst = if accumulate {
+        Strided::new(&mut y, n, 1)
+    } else {
+        Strided::spare(&mut y, n, 1)
+    };
+    gemm_strided(m, n, k, dst, accumulate, lhs, rhs, parallelism);
+    // SAFETY: the gemm wrote all `m x n` floats of the capacity (`gemm_strided` checked that
+    // they fit); with a bias they were initialised already.
+    unsafe { y.set_len(len) };
     y
 }
 
