@@ -861,7 +861,7 @@ fn gemm_rm(
             cs: rhs_cs,
         },
     );
-    gemm_strided(m, n, k, dst, accumulate, lhs, rhs, gemm::Parallelism::None);
+    gemm_strided(m, n, k, dst, accumulate, lhs, rhs, Threads::Calling);
 }
 
 /// The matrix a gemm writes: `len` floats at `ptr` borrowed for `'a`, element `(i, j)` at
@@ -945,6 +945,21 @@ fn holds(len: usize, rs: usize, cs: usize, rows: usize, cols: usize) -> bool {
     rows == 0 || cols == 0 || len > (rows - 1) * rs + (cols - 1) * cs
 }
 
+/// Where a [`gemm_strided`] runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Threads {
+    /// On the calling thread.
+    Calling,
+    /// As two products of about half the columns each, run by [`rayon::join`]: for products
+    /// too small for gemm's own parallelism (below 192³ multiply-adds it runs on one thread) but
+    /// worth two threads, like the acting step's transformer layers (24 rows): 0.58 of one
+    /// gemm's time for those (a scratch benchmark, 2-core Xeon @ 2.6 GHz). Each half writes its
+    /// own columns, so the result has the same bits on any thread count.
+    Halves,
+    /// On the pool, as gemm splits it.
+    Pool,
+}
+
 /// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]` for any strides.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_strided(
@@ -955,13 +970,37 @@ pub(crate) fn gemm_strided(
     accumulate: bool,
     lhs: Operand,
     rhs: Operand,
-    parallelism: gemm::Parallelism,
+    threads: Threads,
 ) {
     assert!(dst.holds(m, n) && lhs.holds(m, k) && rhs.holds(k, n));
     assert!(
         dst.init || !accumulate,
         "a gemm accumulating onto unwritten memory"
     );
+    let h = (n / 2).next_multiple_of(16).min(n);
+    if threads == Threads::Halves && 0 < h && h < n {
+        // The second half starts `h` columns in; `holds` above keeps both inside the buffers.
+        let right = Strided {
+            ptr: dst.ptr.wrapping_add(h * dst.cs),
+            len: dst.len - h * dst.cs,
+            ..dst
+        };
+        let rhs_right = Operand {
+            data: &rhs.data[h * rhs.cs..],
+            ..rhs
+        };
+        let (left, right) = (SendStrided(dst), SendStrided(right));
+        let one = Threads::Calling;
+        rayon::join(
+            move || gemm_strided(m, h, k, left.get(), accumulate, lhs, rhs, one),
+            move || gemm_strided(m, n - h, k, right.get(), accumulate, lhs, rhs_right, one),
+        );
+        return;
+    }
+    let parallelism = match threads {
+        Threads::Pool => gemm::Parallelism::Rayon(0),
+        Threads::Calling | Threads::Halves => gemm::Parallelism::None,
+    };
     // SAFETY: every index the product reads or writes is inside the buffers (checked above),
     // `dst` is borrowed mutably for its lifetime, and it is read only where initialised.
     unsafe {
@@ -988,6 +1027,21 @@ pub(crate) fn gemm_strided(
         );
     }
 }
+
+/// A [`Strided`] sent to another thread of the pool.
+struct SendStrided<'a>(Strided<'a>);
+
+impl<'a> SendStrided<'a> {
+    /// The matrix, taken by a closure as a whole (a field access would capture only the
+    /// field, which is not `Send`).
+    fn get(self) -> Strided<'a> {
+        self.0
+    }
+}
+
+// SAFETY: a `Strided` is a mutable borrow of floats; `Threads::Halves` gives each thread
+// its own columns of it (disjoint elements) and joins both before the borrow ends.
+unsafe impl Send for SendStrided<'_> {}
 
 /// The convolution: per chunk of frames (about [`CHUNK_PIXELS`] columns, see the module doc)
 /// `Y [c_out, n] = W [c_out, taps] · im2col(X) [taps, n]`, scattered back to
@@ -1119,7 +1173,7 @@ fn weight_grad(
                     rs: 1,
                     cs: n,
                 };
-                gemm_strided(c_out, taps, n, dst, true, lhs, rhs, gemm::Parallelism::None);
+                gemm_strided(c_out, taps, n, dst, true, lhs, rhs, Threads::Calling);
             }
             acc
         })

@@ -19,12 +19,16 @@
 //! - bias gradient: the column sums of `dY`, over fixed row blocks summed in a fixed order, so
 //!   the result does not depend on the thread count.
 //!
-//! The gemm runs on the thread pool above flex's own threshold (192³ multiply-adds) and on the
-//! calling thread below it, as flex's matmul does. [`linear`] takes burn's own module, so
-//! parameters, initialisation and checkpoints are unchanged; other backends and dtypes run
-//! `Linear::forward`.
+//! The gemm runs on the thread pool above flex's own threshold (192³ multiply-adds), as two
+//! halves of the columns on two threads from 2²⁰ multiply-adds, and on the calling thread below
+//! that. A forward of at most four rows (acting: one frame's K objects, one feature row) is no
+//! gemm but [`few_rows_product`], which streams the weight in once. [`linear`] takes burn's own
+//! module, so parameters, initialisation and checkpoints are unchanged; other backends and
+//! dtypes run `Linear::forward`.
 
-use super::conv::{Operand, SecondOrder, Strided, f32_data, gemm_strided, on_flex_f32_with};
+use super::conv::{
+    Operand, SecondOrder, Strided, Threads, f32_data, gemm_strided, on_flex_f32_with,
+};
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -41,8 +45,18 @@ use rayon::prelude::*;
 /// flex's threshold for a parallel product (multiply-adds).
 const PARALLEL_OPS: usize = 192 * 192 * 192;
 
+/// Below [`PARALLEL_OPS`], the smallest product run as two halves on the pool
+/// ([`Threads::Halves`]); smaller ones stay on the calling thread.
+const HALVES_OPS: usize = 1 << 20;
+
 /// Rows per block of the bias gradient's column sums.
 const SUM_ROWS: usize = 256;
+
+/// Most input rows a forward takes through [`few_rows_product`] instead of the gemm.
+const FEW_ROWS: usize = 4;
+
+/// Weight floats per part of a [`few_rows_product`] (1 MiB).
+const PART_FLOATS: usize = 1 << 18;
 
 /// `x · W + b` as one gemm per call (see the module doc).
 #[backend_extension(Flex, Autodiff)]
@@ -135,11 +149,16 @@ fn flex_forward(x: &FlexTensor, weight: &FlexTensor, bias: Option<&FlexTensor>) 
         "the input has {d_in} features, the weight {wd} rows"
     );
     let bias = bias.map(f32_data);
+    let bias = bias.as_ref().map(|b| b.storage::<f32>());
+    if rows <= FEW_ROWS {
+        let y = few_rows_product(rows, d_out, d_in, bias, x.storage(), w.storage());
+        return FlexTensor::from_data(TensorData::new(y, [rows, d_out]));
+    }
     let y = product(
         rows,
         d_out,
         d_in,
-        bias.as_ref().map(|b| b.storage::<f32>()),
+        bias,
         Operand::rows(x.storage(), d_in),
         Operand::rows(w.storage(), d_out),
     );
@@ -333,18 +352,10 @@ fn dims2(t: &FlexTensor) -> [usize; 2] {
     [s[0], s[1]]
 }
 
-/// `init + lhs [m, k] · rhs [k, n]` into a new row-major `[m, n]`, where `init` is a row added to
-/// every row of the product (the bias) or nothing.
-fn product(
-    m: usize,
-    n: usize,
-    k: usize,
-    init: Option<&[f32]>,
-    lhs: Operand<'_>,
-    rhs: Operand<'_>,
-) -> Vec<f32> {
-    let len = m * n;
-    let mut y: Vec<f32> = Vec::with_capacity(len);
+/// A vector with room for a row-major `[m, n]`, holding `m` copies of `init` (the bias) where
+/// there is one and nothing otherwise.
+fn with_bias_rows(init: Option<&[f32]>, m: usize, n: usize) -> Vec<f32> {
+    let mut y = Vec::with_capacity(m * n);
     if let Some(row) = init {
         assert_eq!(
             row.len(),
@@ -356,25 +367,131 @@ fn product(
             y.extend_from_slice(row);
         }
     }
+    y
+}
+
+/// `init + lhs [m, k] · rhs [k, n]` into a new row-major `[m, n]`, where `init` is a row added to
+/// every row of the product (the bias) or nothing.
+fn product(
+    m: usize,
+    n: usize,
+    k: usize,
+    init: Option<&[f32]>,
+    lhs: Operand<'_>,
+    rhs: Operand<'_>,
+) -> Vec<f32> {
+    let len = m * n;
+    let mut y = with_bias_rows(init, m, n);
     if k == 0 {
         y.resize(len, 0.0);
         return y;
     }
-    let parallelism = if m.saturating_mul(n).saturating_mul(k) >= PARALLEL_OPS {
-        gemm::Parallelism::Rayon(0)
-    } else {
-        gemm::Parallelism::None
-    };
+    let ops = m.saturating_mul(n).saturating_mul(k);
     let accumulate = init.is_some();
     let dst = if accumulate {
         Strided::new(&mut y, n, 1)
     } else {
         Strided::spare(&mut y, n, 1)
     };
-    gemm_strided(m, n, k, dst, accumulate, lhs, rhs, parallelism);
+    let threads = if ops >= PARALLEL_OPS {
+        Threads::Pool
+    } else if ops >= HALVES_OPS {
+        Threads::Halves
+    } else {
+        Threads::Calling
+    };
+    gemm_strided(m, n, k, dst, accumulate, lhs, rhs, threads);
     // SAFETY: the gemm wrote all `m x n` floats of the capacity (`gemm_strided` checked that
     // they fit); with a bias they were initialised already.
     unsafe { y.set_len(len) };
+    y
+}
+
+/// `init + x [m, k] · w [k, n]` (both row-major) for a handful of rows `m`, into a new
+/// row-major `[m, n]`: the acting step's layers, one frame's K objects or one feature row.
+///
+/// With so few rows a product reads each weight once and does little else with it, so its
+/// speed is the speed the weights stream in at, mostly from memory: the acting step's weights
+/// (about 47 MB at the paper's sizes) do not stay in cache from one step to the next. gemm packs
+/// the weight into panels first and runs such a product on one thread (below [`PARALLEL_OPS`]).
+/// Here the weight's rows are cut into parts of [`PART_FLOATS`], each part runs on the pool and
+/// reads its rows once, front to back, four at a time, adding them scaled into its own `[m, n]`
+/// partial sum, and the partial sums are added in order. The parts depend on the shape only, so
+/// the result does not depend on the thread count. Measured in the acting step
+/// (`octorm bench train-step paper-both-k2 --policy-only`, 2-core Xeon @ 2.6 GHz, each product
+/// timed): the visual encoder's `1 x 4096 -> 1024` 0.96 ms against 1.28 ms, the actor's first
+/// layer 0.37 against 0.43 ms; the products of two rows gained little. A scratch benchmark
+/// of the same shapes from cache: 23-31 GB/s against gemm's 9 at one row.
+fn few_rows_product(
+    m: usize,
+    n: usize,
+    k: usize,
+    init: Option<&[f32]>,
+    x: &[f32],
+    w: &[f32],
+) -> Vec<f32> {
+    assert!(
+        x.len() >= m * k && w.len() >= k * n,
+        "a product past its operands"
+    );
+    let mut y = with_bias_rows(init, m, n);
+    y.resize(m * n, 0.0);
+    if m == 0 || n == 0 || k == 0 {
+        return y;
+    }
+    let part_rows = (PART_FLOATS / n).next_multiple_of(4).max(4);
+    let part = |start: usize| {
+        let end = (start + part_rows).min(k);
+        vectorised(
+            #[inline(always)]
+            || {
+                let mut acc = vec![0f32; m * n];
+                let mut i = start;
+                while i + 4 <= end {
+                    let rows = &w[i * n..(i + 4) * n];
+                    let (w0, rest) = rows.split_at(n);
+                    let (w1, rest) = rest.split_at(n);
+                    let (w2, w3) = rest.split_at(n);
+                    for (r, out) in acc.chunks_exact_mut(n).enumerate() {
+                        let a = &x[r * k + i..r * k + i + 4];
+                        let (a0, a1, a2, a3) = (a[0], a[1], a[2], a[3]);
+                        for ((((o, v0), v1), v2), v3) in
+                            out.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3)
+                        {
+                            *o = *o + a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3;
+                        }
+                    }
+                    i += 4;
+                }
+                for i in i..end {
+                    let row = &w[i * n..(i + 1) * n];
+                    for (r, out) in acc.chunks_exact_mut(n).enumerate() {
+                        let a = x[r * k + i];
+                        for (o, v) in out.iter_mut().zip(row) {
+                            *o += a * v;
+                        }
+                    }
+                }
+                acc
+            },
+        )
+    };
+    let starts: Vec<usize> = (0..k).step_by(part_rows).collect();
+    let partials: Vec<Vec<f32>> = if starts.len() == 1 {
+        vec![part(0)]
+    } else {
+        starts.par_iter().map(|&s| part(s)).collect()
+    };
+    for p in &partials {
+        vectorised(
+            #[inline(always)]
+            || {
+                for (o, v) in y.iter_mut().zip(p) {
+                    *o += v;
+                }
+            },
+        );
+    }
     y
 }
 
@@ -447,6 +564,11 @@ mod tests {
             (vec![300], 200, 192, false),
             (vec![4, 130], 257, 190, true),
             (vec![2, 3], 1, 1, false),
+            // The few-rows product: more than one part, rows not a multiple of four.
+            (vec![2], 1030, 300, true),
+            (vec![1, 8], 2049, 257, false),
+            // Every product of this one in two halves on the pool.
+            (vec![24], 256, 200, true),
         ] {
             let layer = LinearConfig::new(d_in, d_out).with_bias(bias).init(&device);
             // Non-zero bias (burn may initialise it to zero-like values).
@@ -513,6 +635,40 @@ mod tests {
         let (ours, theirs) = (linear(&layer, x.clone()), layer.forward(x));
         assert_eq!(ours.dims(), [3, 11, 48]);
         assert!(max_rel(&flat(ours), &flat(theirs)) < 1e-5);
+    }
+
+    /// The few-rows product's parts are summed in one order whatever the thread count, and the
+    /// AVX2 path gives the baseline's bits.
+    #[test]
+    fn few_rows_product_does_not_depend_on_the_pool_or_the_vector_width() {
+        let (m, k, n) = (3, 4 * (PART_FLOATS / 96) + 5, 96);
+        let value = |i: usize| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5;
+        let x: Vec<f32> = (0..m * k).map(value).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| value(i + 11)).collect();
+        let b: Vec<f32> = (0..n).map(|i| value(i + 3)).collect();
+        let pooled = few_rows_product(m, n, k, Some(&b), &x, &w);
+        let single = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| few_rows_product(m, n, k, Some(&b), &x, &w));
+        assert_eq!(pooled, single);
+        let baseline =
+            crate::model::simd::baseline_only(|| few_rows_product(m, n, k, Some(&b), &x, &w));
+        assert_eq!(pooled, baseline);
+        for r in 0..m {
+            for c in 0..n {
+                let exact = b[c] as f64
+                    + (0..k)
+                        .map(|i| x[r * k + i] as f64 * w[i * n + c] as f64)
+                        .sum::<f64>();
+                let got = pooled[r * n + c] as f64;
+                assert!(
+                    (got - exact).abs() < 1e-3,
+                    "[{r}, {c}]: {got} against {exact}"
+                );
+            }
+        }
     }
 
     /// The bias gradient's blocks are summed in one order whatever the thread count.
