@@ -264,7 +264,9 @@ impl Actor {
             .expect("an observation part");
         let acts: Vec<i64> = self.history.iter().map(|(_, a)| *a).collect();
         let n = acts.len();
-        let (context, current) = match self.mode {
+        let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
+        let observe = |context: &Latents| wm.observe(context, actions, &mut wm.single_pass_cache());
+        let (hidden, current) = match self.mode {
             ActingContext::Reencode => {
                 let mut steps: Vec<Observation> = self
                     .history
@@ -276,7 +278,7 @@ impl Actor {
                     .collect();
                 steps.push(obs.clone());
                 let all = wm.encode(&Observation::cat_time(steps)).samples;
-                (all.slice_time(0..n), all.slice_time(n..n + 1))
+                (observe(&all.slice_time(0..n)), all.slice_time(n..n + 1))
             }
             ActingContext::Cached => {
                 let hist: Vec<Latents> = self
@@ -287,11 +289,19 @@ impl Actor {
                         Remembered::Observation(_) => panic!("a caching actor keeps latents"),
                     })
                     .collect();
-                (Latents::cat_time(hist), wm.encode(obs).samples)
+                let context = Latents::cat_time(hist);
+                let encode = || wm.encode(obs).samples;
+                if device == Device::flex() {
+                    // The history's pass does not need this frame: on the CPU both at once, on
+                    // the pool (alone, their products are too small to keep both threads busy;
+                    // a GPU queues them anyway). Only the encoding draws random numbers, so the
+                    // draws keep their order.
+                    rayon::join(|| observe(&context), encode)
+                } else {
+                    (observe(&context), encode())
+                }
             }
         };
-        let actions = Tensor::<2, Int>::from_data(TensorData::new(acts, [1, n]), &device);
-        let hidden = wm.observe(&context, actions, &mut wm.single_pass_cache());
         let [_, t, slots, d] = hidden.dims();
         let last = hidden.slice([0..1, t - 1..t, 0..slots, 0..d]);
         let features = wm
