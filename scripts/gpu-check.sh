@@ -30,7 +30,8 @@
 #   GPU_CHECK_ALLOW_CPU  1: accept a software adapter (lavapipe) and shrink every case to a
 #                        tiny model and a few steps, to test this script without a GPU
 #   GPU_CHECK_LIMITS     the three steps' time limits in seconds (default "60 140 200"; with
-#                        GPU_CHECK_ALLOW_CPU "120 240 240")
+#                        GPU_CHECK_ALLOW_CPU "120 900 480": lavapipe compiles every kernel on
+#                        first use; with empty caches the tiny bench took 496 s)
 set -uo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 
@@ -162,7 +163,9 @@ if [ "$allow_cpu" = 1 ]; then
     --set world_model.visual_channels=4 --set world_model.max_seq_len=16
     --set agent.hidden=32 --set agent.layers=1 --set train.imagine_every=1
     --set logging.log_every=2)
-  limits=(120 240 240)
+  # With empty caches (target/environment, Mesa's shader cache) on a 2-core Xeon @ 2.6 GHz
+  # (2026-12-22): devices 38 s, the tiny bench 496 s (85 s warm), Pong 110 s.
+  limits=(120 900 480)
 else
   device=wgpu:gpu
   bench_case=paper-both-k2
