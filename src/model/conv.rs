@@ -40,6 +40,7 @@
 //! (64 frames): im2col 4.2 -> 1.7 ms, col2im 3.0 -> 2.2 ms; 64 -> 128: 1.1 -> 0.6 ms and
 //! 0.85 -> 0.76 ms. At 16 values a run the general path is as fast, so it stays there.
 
+use super::norm_act::{affine, batch_norm_silu, sigmoid};
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -49,8 +50,8 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
-use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
+use burn::nn::{BatchNorm, PaddingConfig2d};
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
@@ -69,6 +70,18 @@ pub trait GemmConv: Backend {
     fn gemm_conv_transpose2d(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// [`gemm_conv2d`](Self::gemm_conv2d) followed by `silu(scale[o] y + shift[o])` for each
+    /// output channel `o` (`scale`, `shift`: `[c_out]`), applied in the pass that lays the
+    /// product out: a batch norm with fixed statistics folded into an affine, then SiLU.
+    /// Inference only (no backward).
+    fn gemm_conv2d_affine_silu(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self>;
@@ -100,7 +113,23 @@ impl GemmConv for Flex {
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self> {
-        forward(&x, &weight, stride, padding)
+        forward(&x, &weight, stride, padding, None)
+    }
+
+    fn gemm_conv2d_affine_silu(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let (scale, shift) = (f32_data(&scale), f32_data(&shift));
+        let affine = Affine {
+            scale: scale.storage(),
+            shift: shift.storage(),
+        };
+        forward(&x, &weight, stride, padding, Some(&affine))
     }
 
     fn gemm_conv_transpose2d(
@@ -241,6 +270,20 @@ impl<B: Backend + GemmConv, C: CheckpointStrategy> GemmConv for Autodiff<B, C> {
         }
     }
 
+    fn gemm_conv2d_affine_silu(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let _ = (x, weight, scale, shift, stride, padding);
+        // `conv2d_batch_norm_silu` takes the unfused ops there: this kernel has no backward,
+        // and wrapping its result untracked would cut the gradient silently.
+        panic!("the fused inference convolution does not run on an autodiff device");
+    }
+
     fn gemm_conv_transpose2d(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -354,6 +397,67 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         padding,
     ));
     with_bias(y, conv.bias.as_ref())
+}
+
+/// `batch_norm_silu(norm, conv2d(conv, x))` (see [`batch_norm_silu`]), with the batch norm and
+/// SiLU applied as the convolution lays its output out where the norm uses its running
+/// statistics ([`fuses_norm`]). There the norm is an affine per channel, and folding it into
+/// the convolution's last pass saves a pass over the output (the visual encoder in
+/// imagination). The same bits as the unfused pair.
+///
+/// # Shapes
+/// - `x`: `[batch, channels_in, height, width]`
+/// - output: `[batch, channels_out, out_height, out_width]`
+pub fn conv2d_batch_norm_silu(conv: &Conv2d, norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
+    let device = x.device();
+    let c_out = conv.weight.dims()[0];
+    let padding = supported_conv(conv, &x).filter(|_| fuses_norm(conv, norm, &x));
+    let Some(padding) = padding else {
+        return batch_norm_silu(norm, conv2d(conv, x));
+    };
+    let values = |t: Tensor<1>| -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 values")
+    };
+    let (gamma, beta) = (values(norm.gamma.val()), values(norm.beta.val()));
+    let (mean, variance) = (
+        values(norm.running_mean.value()),
+        values(norm.running_var.value()),
+    );
+    let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c_out)
+        .map(|o| {
+            let (scale, shift, _) = affine(gamma[o], beta[o], mean[o], variance[o], norm.epsilon);
+            (scale, shift)
+        })
+        .unzip();
+    let vector = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [c_out]), &device);
+    Tensor::<4>::from_dispatch(<Dispatch as GemmConv>::gemm_conv2d_affine_silu(
+        x.into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        vector(scale).into_dispatch(),
+        vector(shift).into_dispatch(),
+        conv.stride[0],
+        padding,
+    ))
+}
+
+/// Whether [`conv2d_batch_norm_silu`] folds the norm into the convolution: off autodiff (the
+/// norm uses its running statistics), on flex, a convolution without bias, and at least
+/// [`MIN_CHUNKS`] frames. With fewer frames the convolution makes fewer chunks than there are
+/// threads, so the affine would run on fewer cores than the separate norm pass may take, for
+/// activations too small for the saved pass to matter. That keeps the acting step (one frame)
+/// on the path its 5 ms target was measured on: fused, six alternated pairs of its cached
+/// step at `cpu-visual` gave 3.7-4.9 ms against 3.3-4.0 ms, not clearly apart.
+pub(crate) fn fuses_norm(conv: &Conv2d, norm: &BatchNorm, x: &Tensor<4>) -> bool {
+    let c_out = conv.weight.dims()[0];
+    !x.device().is_autodiff()
+        && conv.bias.is_none()
+        && norm.gamma.dims()[0] == c_out
+        && x.dims()[0] >= MIN_CHUNKS
+        && on_flex_f32_with(x, &norm.gamma.val())
+        && supported_conv(conv, x).is_some()
 }
 
 /// `deconv.forward(x)` computed by the gemm kernels wherever the module, device and dtype
@@ -833,6 +937,28 @@ fn scatter_channels(y: &[f32], frames: usize, c_out: usize, px: usize, out: &mut
     }
 }
 
+/// [`scatter_channels`] through `affine` (`silu(scale[o] v + shift[o])` for each value `v` of
+/// channel `o`): the same products as `norm_act`'s inference batch norm + SiLU, so the same
+/// bits, without a second pass over the output.
+fn scatter_channels_affine_silu(y: &[f32], frames: usize, px: usize, a: &Affine, out: &mut [f32]) {
+    let c_out = a.scale.len();
+    vectorised(
+        #[inline(always)]
+        || {
+            for f in 0..frames {
+                for (c, (&scale, &shift)) in a.scale.iter().zip(a.shift).enumerate() {
+                    let src = &y[c * frames * px + f * px..c * frames * px + (f + 1) * px];
+                    let dst = &mut out[(f * c_out + c) * px..(f * c_out + c + 1) * px];
+                    for (d, &v) in dst.iter_mut().zip(src) {
+                        let z = v * scale + shift;
+                        *d = z * sigmoid(z);
+                    }
+                }
+            }
+        },
+    )
+}
+
 /// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]`, all row-major with the given row lengths.
 #[allow(clippy::too_many_arguments)]
 fn gemm_rm(
@@ -1043,10 +1169,23 @@ impl<'a> SendStrided<'a> {
 // its own columns of it (disjoint elements) and joins both before the borrow ends.
 unsafe impl Send for SendStrided<'_> {}
 
+/// A per-channel affine followed by SiLU, applied to a convolution's output as it is laid out
+/// (`silu(scale[o] y + shift[o])`).
+struct Affine<'a> {
+    scale: &'a [f32],
+    shift: &'a [f32],
+}
+
 /// The convolution: per chunk of frames (about [`CHUNK_PIXELS`] columns, see the module doc)
 /// `Y [c_out, n] = W [c_out, taps] · im2col(X) [taps, n]`, scattered back to
-/// `[frames, c_out, pixels]`.
-fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -> FlexTensor {
+/// `[frames, c_out, pixels]`, through `affine` where one is given.
+fn forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    stride: usize,
+    padding: usize,
+    affine: Option<&Affine>,
+) -> FlexTensor {
     let [b, c_in, h, w] = dims4(x);
     let [c_out, wc, k, _] = dims4(weight);
     assert_eq!(wc, c_in, "the input has {c_in} channels, the weight {wc}");
@@ -1057,6 +1196,14 @@ fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -
     let (xs, wt): (&[f32], &[f32]) = (x.storage(), weight.storage());
     let fpc = g.frames_per_chunk(b);
     let (taps, px) = (g.taps(), g.out_pixels());
+    if let Some(a) = affine {
+        assert!(
+            a.scale.len() == c_out && a.shift.len() == c_out,
+            "the affine has {} scales and {} shifts for {c_out} channels",
+            a.scale.len(),
+            a.shift.len()
+        );
+    }
     let mut y = vec![0f32; b * c_out * px];
     y.par_chunks_mut(fpc * c_out * px)
         .zip(xs.par_chunks(fpc * c_in * h * w))
@@ -1074,7 +1221,10 @@ fn forward(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -
                 fill_cols(&g, x, frames, cols, split);
                 // Y [c_out, n] = W [c_out, taps] · cols [taps, n]
                 gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
-                scatter_channels(&out[..c_out * n], frames, c_out, px, y);
+                match affine {
+                    Some(a) => scatter_channels_affine_silu(&out[..c_out * n], frames, px, a, y),
+                    None => scatter_channels(&out[..c_out * n], frames, c_out, px, y),
+                }
             },
         );
     FlexTensor::from_data(TensorData::new(y, [b, c_out, ho, wo]))
@@ -1414,6 +1564,74 @@ mod tests {
         let y = conv2d(&conv, x.clone());
         assert!(rel_err(y.clone(), conv.forward(x)) < 1e-5);
         assert!(rel_err(conv_transpose2d(&deconv, y.clone()), deconv.forward(y)) < 1e-5);
+    }
+
+    /// The fused inference path gives the unfused pair's bits: the general and the narrow
+    /// im2col paths, one frame a chunk and several, a layer whose running statistics and
+    /// affine are far from the defaults. Small batches, a layer with a bias and the autodiff
+    /// device take the unfused pair.
+    #[test]
+    fn conv_with_inference_batch_norm_and_silu_matches_the_unfused_pair_bit_for_bit() {
+        use burn::nn::BatchNormConfig;
+        let device = Device::flex();
+        let uniform = |n: usize, lo: f32, hi: f32, device: &Device| {
+            Tensor::<1>::random([n], Distribution::Uniform(lo as f64, hi as f64), device)
+        };
+        let layers = |c_in: usize, c_out: usize, bias: bool, device: &Device| {
+            let conv = Conv2dConfig::new([c_in, c_out], [4, 4])
+                .with_stride([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(bias)
+                .init(device);
+            let mut norm = BatchNormConfig::new(c_out).init(device);
+            norm.gamma = norm.gamma.map(|_| uniform(c_out, -1.5, 1.5, device));
+            norm.beta = norm.beta.map(|_| uniform(c_out, -1.0, 1.0, device));
+            norm.running_mean.update(uniform(c_out, -0.5, 0.5, device));
+            norm.running_var.update(uniform(c_out, 0.2, 3.0, device));
+            (conv, norm)
+        };
+        // The general path at one frame a chunk and several, the narrow path, an odd side, and
+        // a batch too small to fuse.
+        for (batch, c_in, c_out, side) in [
+            (8, 3, 5, 64),
+            (9, 3, 5, 34),
+            (70, 4, 6, 8),
+            (8, 6, 7, 9),
+            (1, 3, 5, 16),
+        ] {
+            let (conv, norm) = layers(c_in, c_out, false, &device);
+            let x = Tensor::<4>::random(
+                [batch, c_in, side, side],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            assert_eq!(fuses_norm(&conv, &norm, &x), batch >= MIN_CHUNKS);
+            let fused = conv2d_batch_norm_silu(&conv, &norm, x.clone());
+            let unfused = batch_norm_silu(&norm, conv2d(&conv, x.clone()));
+            assert_eq!(fused.dims(), unfused.dims());
+            assert_eq!(
+                fused.into_data().try_into_vec::<f32>().unwrap(),
+                unfused.clone().into_data().try_into_vec::<f32>().unwrap(),
+                "batch {batch}, {c_in} -> {c_out} at {side}"
+            );
+            // And the pair is what burn's own modules compute.
+            let burn = burn::tensor::activation::silu(norm.forward(conv.forward(x)));
+            assert!(rel_err(unfused, burn) < 1e-4, "batch {batch} at {side}");
+        }
+        let (conv, norm) = layers(3, 5, true, &device);
+        let x = Tensor::<4>::random([8, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
+        assert!(!fuses_norm(&conv, &norm, &x));
+        let with_bias = conv2d_batch_norm_silu(&conv, &norm, x.clone());
+        let burn = burn::tensor::activation::silu(norm.forward(conv.forward(x)));
+        assert!(rel_err(with_bias, burn) < 1e-4);
+        // On autodiff the norm trains on batch statistics, which the fused path cannot take.
+        let train = Device::flex().autodiff();
+        let (conv, norm) = layers(3, 5, false, &train);
+        let x = Tensor::<4>::random([8, 3, 8, 8], Distribution::Normal(0.0, 1.0), &train);
+        assert!(!fuses_norm(&conv, &norm, &x));
+        let y = conv2d_batch_norm_silu(&conv, &norm, x.clone());
+        let expected = batch_norm_silu(&norm, conv2d(&conv, x));
+        assert!(rel_err(y, expected) < 1e-6);
     }
 
     #[test]

@@ -363,7 +363,13 @@ fn channel_values(t: &FlexTensor) -> Vec<f32> {
 
 /// `(scale, shift, 1 / sqrt(var + ε))` of one channel, with `γ x̂ + β = scale x + shift`: the
 /// norm and its affine folded into one product.
-fn affine(gamma: f32, beta: f32, mean: f32, variance: f32, epsilon: f64) -> (f32, f32, f32) {
+pub(super) fn affine(
+    gamma: f32,
+    beta: f32,
+    mean: f32,
+    variance: f32,
+    epsilon: f64,
+) -> (f32, f32, f32) {
     let rstd = 1.0 / (variance as f64 + epsilon).sqrt();
     let scale = gamma as f64 * rstd;
     (

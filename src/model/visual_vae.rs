@@ -171,7 +171,7 @@ impl VisualVae {
         );
         let mut x = frames.reshape([b * t, c, h, w]);
         for (conv, norm) in self.encoder_convs.iter().zip(&self.encoder_norms) {
-            x = batch_norm_silu(norm, super::conv::conv2d(conv, x));
+            x = super::conv::conv2d_batch_norm_silu(conv, norm, x);
         }
         let flat = self.last_channels * self.final_width * self.final_width;
         let logits = linear(&self.posterior_logits, x.reshape([b * t, flat]));
