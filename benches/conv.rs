@@ -32,8 +32,6 @@ fn main() {
     let stem: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(32);
     // The allocator settings the binary runs with, so freed activations are reused as in training.
     octorm::alloc::keep_freed_memory();
-    // The allocator settings the binary runs with, so freed activations are reused as in training.
-    octorm::alloc::keep_freed_memory();
     let (c1, c2, c3, c4) = (stem, 2 * stem, 4 * stem, 8 * stem);
     let device = Device::flex().autodiff();
     device.seed(0);
