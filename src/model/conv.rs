@@ -40,7 +40,7 @@
 //! (64 frames): im2col 4.2 -> 1.7 ms, col2im 3.0 -> 2.2 ms; 64 -> 128: 1.1 -> 0.6 ms and
 //! 0.85 -> 0.76 ms. At 16 values a run the general path is as fast, so it stays there.
 
-use super::norm_act::{affine, batch_norm_silu, sigmoid};
+use super::norm_act::{affine, batch_norm_silu, channel_values, sigmoid};
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -73,15 +73,19 @@ pub trait GemmConv: Backend {
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self>;
-    /// [`gemm_conv2d`](Self::gemm_conv2d) followed by `silu(scale[o] y + shift[o])` for each
-    /// output channel `o` (`scale`, `shift`: `[c_out]`), applied in the pass that lays the
-    /// product out: a batch norm with fixed statistics folded into an affine, then SiLU.
-    /// Inference only (no backward).
-    fn gemm_conv2d_affine_silu(
+    /// [`gemm_conv2d`](Self::gemm_conv2d) followed by a batch norm with the given statistics
+    /// (`gamma`, `beta`, `mean`, `variance`: `[c_out]`) and SiLU, applied in the pass that lays
+    /// the product out (the norm folded into an affine per channel). Inference only (no
+    /// backward).
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_conv2d_norm_silu(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self>;
@@ -116,20 +120,25 @@ impl GemmConv for Flex {
         forward(&x, &weight, stride, padding, None)
     }
 
-    fn gemm_conv2d_affine_silu(
+    fn gemm_conv2d_norm_silu(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self> {
-        let (scale, shift) = (f32_data(&scale), f32_data(&shift));
-        let affine = Affine {
-            scale: scale.storage(),
-            shift: shift.storage(),
-        };
-        forward(&x, &weight, stride, padding, Some(&affine))
+        let [gamma, beta, mean, variance] = [&gamma, &beta, &mean, &variance].map(channel_values);
+        let (scale, shift) = (0..gamma.len())
+            .map(|o| {
+                let (scale, shift, _) = affine(gamma[o], beta[o], mean[o], variance[o], epsilon);
+                (scale, shift)
+            })
+            .unzip();
+        forward(&x, &weight, stride, padding, Some(&Affine { scale, shift }))
     }
 
     fn gemm_conv_transpose2d(
@@ -270,15 +279,20 @@ impl<B: Backend + GemmConv, C: CheckpointStrategy> GemmConv for Autodiff<B, C> {
         }
     }
 
-    fn gemm_conv2d_affine_silu(
+    fn gemm_conv2d_norm_silu(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        variance: FloatTensor<Self>,
+        epsilon: f64,
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self> {
-        let _ = (x, weight, scale, shift, stride, padding);
+        let _ = (
+            x, weight, gamma, beta, mean, variance, epsilon, stride, padding,
+        );
         // `conv2d_batch_norm_silu` takes the unfused ops there: this kernel has no backward,
         // and wrapping its result untracked would cut the gradient silently.
         panic!("the fused inference convolution does not run on an autodiff device");
@@ -401,63 +415,47 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 
 /// `batch_norm_silu(norm, conv2d(conv, x))` (see [`batch_norm_silu`]), with the batch norm and
 /// SiLU applied as the convolution lays its output out where the norm uses its running
-/// statistics ([`fuses_norm`]). There the norm is an affine per channel, and folding it into
-/// the convolution's last pass saves a pass over the output (the visual encoder in
+/// statistics ([`fused_padding`]). There the norm is an affine per channel, and folding it
+/// into the convolution's last pass saves a pass over the output (the visual encoder in
 /// imagination). The same bits as the unfused pair.
 ///
 /// # Shapes
 /// - `x`: `[batch, channels_in, height, width]`
 /// - output: `[batch, channels_out, out_height, out_width]`
 pub fn conv2d_batch_norm_silu(conv: &Conv2d, norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
-    let device = x.device();
-    let c_out = conv.weight.dims()[0];
-    let padding = supported_conv(conv, &x).filter(|_| fuses_norm(conv, norm, &x));
-    let Some(padding) = padding else {
+    let Some(padding) = fused_padding(conv, norm, &x) else {
         return batch_norm_silu(norm, conv2d(conv, x));
     };
-    let values = |t: Tensor<1>| -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("f32 values")
-    };
-    let (gamma, beta) = (values(norm.gamma.val()), values(norm.beta.val()));
-    let (mean, variance) = (
-        values(norm.running_mean.value()),
-        values(norm.running_var.value()),
-    );
-    let (scale, shift): (Vec<f32>, Vec<f32>) = (0..c_out)
-        .map(|o| {
-            let (scale, shift, _) = affine(gamma[o], beta[o], mean[o], variance[o], norm.epsilon);
-            (scale, shift)
-        })
-        .unzip();
-    let vector = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [c_out]), &device);
-    Tensor::<4>::from_dispatch(<Dispatch as GemmConv>::gemm_conv2d_affine_silu(
+    let stats = |s: &burn::module::RunningState<Tensor<1>>| s.value().to_device(&x.device());
+    let (mean, variance) = (stats(&norm.running_mean), stats(&norm.running_var));
+    Tensor::<4>::from_dispatch(<Dispatch as GemmConv>::gemm_conv2d_norm_silu(
         x.into_dispatch(),
         conv.weight.val().into_dispatch(),
-        vector(scale).into_dispatch(),
-        vector(shift).into_dispatch(),
+        norm.gamma.val().into_dispatch(),
+        norm.beta.val().into_dispatch(),
+        mean.into_dispatch(),
+        variance.into_dispatch(),
+        norm.epsilon,
         conv.stride[0],
         padding,
     ))
 }
 
-/// Whether [`conv2d_batch_norm_silu`] folds the norm into the convolution: off autodiff (the
-/// norm uses its running statistics), on flex, a convolution without bias, and at least
-/// [`MIN_CHUNKS`] frames. With fewer frames the convolution makes fewer chunks than there are
+/// The convolution's padding where [`conv2d_batch_norm_silu`] folds the norm into it, `None`
+/// where it takes the unfused pair. It folds off autodiff (the norm uses its running
+/// statistics), on flex, for a convolution the kernels take and that has no bias, and for at
+/// least [`MIN_CHUNKS`] frames. With fewer frames the convolution makes fewer chunks than there are
 /// threads, so the affine would run on fewer cores than the separate norm pass may take, for
 /// activations too small for the saved pass to matter. That keeps the acting step (one frame)
 /// on the path its 5 ms target was measured on: fused, six alternated pairs of its cached
 /// step at `cpu-visual` gave 3.7-4.9 ms against 3.3-4.0 ms, not clearly apart.
-pub(crate) fn fuses_norm(conv: &Conv2d, norm: &BatchNorm, x: &Tensor<4>) -> bool {
-    let c_out = conv.weight.dims()[0];
-    !x.device().is_autodiff()
+fn fused_padding(conv: &Conv2d, norm: &BatchNorm, x: &Tensor<4>) -> Option<usize> {
+    let fuses = !x.device().is_autodiff()
         && conv.bias.is_none()
-        && norm.gamma.dims()[0] == c_out
+        && norm.gamma.dims()[0] == conv.weight.dims()[0]
         && x.dims()[0] >= MIN_CHUNKS
-        && on_flex_f32_with(x, &norm.gamma.val())
-        && supported_conv(conv, x).is_some()
+        && on_flex_f32_with(x, &norm.gamma.val());
+    supported_conv(conv, x).filter(|_| fuses)
 }
 
 /// `deconv.forward(x)` computed by the gemm kernels wherever the module, device and dtype
@@ -946,7 +944,7 @@ fn scatter_channels_affine_silu(y: &[f32], frames: usize, px: usize, a: &Affine,
         #[inline(always)]
         || {
             for f in 0..frames {
-                for (c, (&scale, &shift)) in a.scale.iter().zip(a.shift).enumerate() {
+                for (c, (&scale, &shift)) in a.scale.iter().zip(&a.shift).enumerate() {
                     let src = &y[c * frames * px + f * px..c * frames * px + (f + 1) * px];
                     let dst = &mut out[(f * c_out + c) * px..(f * c_out + c + 1) * px];
                     for (d, &v) in dst.iter_mut().zip(src) {
@@ -1171,9 +1169,9 @@ unsafe impl Send for SendStrided<'_> {}
 
 /// A per-channel affine followed by SiLU, applied to a convolution's output as it is laid out
 /// (`silu(scale[o] y + shift[o])`).
-struct Affine<'a> {
-    scale: &'a [f32],
-    shift: &'a [f32],
+struct Affine {
+    scale: Vec<f32>,
+    shift: Vec<f32>,
 }
 
 /// The convolution: per chunk of frames (about [`CHUNK_PIXELS`] columns, see the module doc)
@@ -1605,7 +1603,10 @@ mod tests {
                 Distribution::Normal(0.0, 1.0),
                 &device,
             );
-            assert_eq!(fuses_norm(&conv, &norm, &x), batch >= MIN_CHUNKS);
+            assert_eq!(
+                fused_padding(&conv, &norm, &x).is_some(),
+                batch >= MIN_CHUNKS
+            );
             let fused = conv2d_batch_norm_silu(&conv, &norm, x.clone());
             let unfused = batch_norm_silu(&norm, conv2d(&conv, x.clone()));
             assert_eq!(fused.dims(), unfused.dims());
@@ -1620,7 +1621,7 @@ mod tests {
         }
         let (conv, norm) = layers(3, 5, true, &device);
         let x = Tensor::<4>::random([8, 3, 8, 8], Distribution::Normal(0.0, 1.0), &device);
-        assert!(!fuses_norm(&conv, &norm, &x));
+        assert!(fused_padding(&conv, &norm, &x).is_none());
         let with_bias = conv2d_batch_norm_silu(&conv, &norm, x.clone());
         let burn = burn::tensor::activation::silu(norm.forward(conv.forward(x)));
         assert!(rel_err(with_bias, burn) < 1e-4);
@@ -1628,7 +1629,7 @@ mod tests {
         let train = Device::flex().autodiff();
         let (conv, norm) = layers(3, 5, false, &train);
         let x = Tensor::<4>::random([8, 3, 8, 8], Distribution::Normal(0.0, 1.0), &train);
-        assert!(!fuses_norm(&conv, &norm, &x));
+        assert!(fused_padding(&conv, &norm, &x).is_none());
         let y = conv2d_batch_norm_silu(&conv, &norm, x.clone());
         let expected = batch_norm_silu(&norm, conv2d(&conv, x));
         assert!(rel_err(y, expected) < 1e-6);

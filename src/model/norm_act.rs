@@ -357,7 +357,8 @@ pub(super) fn with_vector_pair(
     )
 }
 
-fn channel_values(t: &FlexTensor) -> Vec<f32> {
+/// A per-channel vector's values (`[channels]`), as f32.
+pub(super) fn channel_values(t: &FlexTensor) -> Vec<f32> {
     f32_data(t).storage::<f32>().to_vec()
 }
 
