@@ -31,3 +31,19 @@ pub fn keep_freed_memory() {
         libc::mallopt(libc::M_TOP_PAD, 256 << 20);
     }
 }
+
+/// `len` floats of unspecified value, for an output every float of which its kernel writes:
+/// `vec![0.0; len]` zeroes the block first, and with [`keep_freed_memory`] a reused block is
+/// zeroed by `memset` on the calling thread, before the kernel's threads start. A world-model
+/// update at batch 512 allocates about 1 GB of such outputs (the visual VAE's activations and
+/// their gradients), zeroed on one core while the other waited.
+///
+/// # Safety
+/// The caller writes every float before any is read.
+#[allow(clippy::uninit_vec)]
+pub(crate) unsafe fn uninit_f32(len: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    // SAFETY: the capacity holds `len` floats; the caller writes them before reading them.
+    unsafe { v.set_len(len) };
+    v
+}

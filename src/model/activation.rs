@@ -15,6 +15,7 @@
 use super::conv::{f32_data, on_flex_f32};
 use super::norm_act::{exp, lane_sum, sigmoid};
 use super::simd::vectorised;
+use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -56,7 +57,8 @@ impl FusedActivation for Flex {
     fn fused_silu(x: FloatTensor<Self>) -> FloatTensor<Self> {
         let x = f32_data(&x);
         let xs: &[f32] = x.storage();
-        let mut y = vec![0f32; xs.len()];
+        // SAFETY: the chunks below cover `y` and write each float.
+        let mut y = unsafe { uninit_f32(xs.len()) };
         y.par_chunks_mut(CHUNK)
             .zip(xs.par_chunks(CHUNK))
             .for_each(|(y, x)| {
@@ -76,7 +78,8 @@ impl FusedActivation for Flex {
         let (x, grad) = (f32_data(&x), f32_data(&grad));
         same_shape(&x, &grad);
         let (xs, dy): (&[f32], &[f32]) = (x.storage(), grad.storage());
-        let mut dx = vec![0f32; xs.len()];
+        // SAFETY: the chunks below cover `dx` and write each float.
+        let mut dx = unsafe { uninit_f32(xs.len()) };
         dx.par_chunks_mut(CHUNK)
             .zip(xs.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
             .for_each(|(dx, (x, dy))| {
@@ -97,7 +100,8 @@ impl FusedActivation for Flex {
         let x = f32_data(&x);
         let d = last_dim(&x);
         let xs: &[f32] = x.storage();
-        let mut y = vec![0f32; xs.len()];
+        // SAFETY: the chunks below cover `y` and write each float.
+        let mut y = unsafe { uninit_f32(xs.len()) };
         let per = rows_per_task(d) * d;
         y.par_chunks_mut(per)
             .zip(xs.par_chunks(per))
@@ -137,7 +141,8 @@ impl FusedActivation for Flex {
         same_shape(&y, &grad);
         let d = last_dim(&y);
         let (ys, dy): (&[f32], &[f32]) = (y.storage(), grad.storage());
-        let mut dx = vec![0f32; ys.len()];
+        // SAFETY: the chunks below cover `dx` and write each float.
+        let mut dx = unsafe { uninit_f32(ys.len()) };
         let per = rows_per_task(d) * d;
         dx.par_chunks_mut(per)
             .zip(ys.par_chunks(per).zip(dy.par_chunks(per)))

@@ -42,6 +42,7 @@
 
 use super::norm_act::{affine, batch_norm_silu, channel_values, sigmoid};
 use super::simd::vectorised;
+use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -792,9 +793,11 @@ fn phases<'a>(g: &Geometry, x: &'a [f32], buf: &'a mut Vec<f32>) -> &'a [f32] {
     &buf[..n]
 }
 
-/// [`col2im`] of `cols` onto frames `dx` (zero on entry), through the phase-split `buf`.
+/// [`col2im`] of `cols` into frames `dx` (every float written), through the phase-split `buf`
+/// at stride 2 and above.
 fn col2im_frames(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
     if g.s == 1 {
+        dx.fill(0.0);
         return col2im(g, cols, frames, dx);
     }
     let n = dx.len() / g.w * g.s * phase_len(g);
@@ -906,7 +909,8 @@ fn fill_cols(g: &Geometry, x: &[f32], frames: usize, cols: &mut [f32], buf: &mut
     }
 }
 
-/// `dx` (zero on entry) = col2im of `cols`, by whichever path suits the geometry.
+/// `dx` = col2im of `cols`, by whichever path suits the geometry; every float of `dx` is
+/// written, whatever it held (the paths sum into zeroed scratch and copy out, or zero `dx`).
 fn add_cols(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &mut [f32]) {
     if g.wo <= SMALL_WIDTH {
         col2im_small(g, cols, frames, buf, dx);
@@ -1202,14 +1206,16 @@ fn forward(
             a.shift.len()
         );
     }
-    let mut y = vec![0f32; b * c_out * px];
+    // SAFETY: every chunk scatters all `c_out * px` outputs of each of its frames.
+    let mut y = unsafe { uninit_f32(b * c_out * px) };
     y.par_chunks_mut(fpc * c_out * px)
         .zip(xs.par_chunks(fpc * c_in * h * w))
         .for_each_init(
             || {
                 (
                     vec![0f32; taps * fpc * px],
-                    vec![0f32; c_out * fpc * px],
+                    // SAFETY: the product writes the `c_out * n` floats the scatter reads.
+                    unsafe { uninit_f32(c_out * fpc * px) },
                     Vec::new(),
                 )
             },
@@ -1245,18 +1251,23 @@ fn input_grad(
     let g = Geometry::new(c_in, [height, width], [ho, wo], k, stride, padding);
     let (weight, grad) = (f32_data(weight), f32_data(grad));
     let (wt, dy): (&[f32], &[f32]) = (weight.storage(), grad.storage());
-    let mut dx = vec![0f32; b * c_in * height * width];
+    // SAFETY: `add_cols` writes all of each chunk's `dx`.
+    let mut dx = unsafe { uninit_f32(b * c_in * height * width) };
     let fpc = g.frames_per_chunk(b);
     let (taps, px) = (g.taps(), g.out_pixels());
     dx.par_chunks_mut(fpc * c_in * height * width)
         .zip(dy.par_chunks(fpc * c_out * px))
         .for_each_init(
             || {
-                (
-                    vec![0f32; c_out * fpc * px],
-                    vec![0f32; taps * fpc * px],
-                    Vec::new(),
-                )
+                // SAFETY: the gather writes the `c_out * n` floats the product reads, and the
+                // product the `taps * n` that `add_cols` reads.
+                unsafe {
+                    (
+                        uninit_f32(c_out * fpc * px),
+                        uninit_f32(taps * fpc * px),
+                        Vec::new(),
+                    )
+                }
             },
             |(gathered, cols, split), (dx, dy)| {
                 let frames = dy.len() / (c_out * px);
@@ -1465,7 +1476,8 @@ mod tests {
             im2col_small(&g, &x, frames, &mut narrow, &mut buf);
             assert_eq!(general, narrow, "im2col at {h}x{w}, k {k}, s {s}, p {p}");
             let cols: Vec<f32> = (0..n).map(|i| ((i * 53) % 97) as f32 / 9.0 - 5.0).collect();
-            let (mut general, mut narrow) = (vec![0f32; x.len()], vec![0f32; x.len()]);
+            // Different contents on entry: both paths must write every float of `dx`.
+            let (mut general, mut narrow) = (vec![f32::NAN; x.len()], vec![3f32; x.len()]);
             col2im_frames(&g, &cols, frames, &mut buf, &mut general);
             col2im_small(&g, &cols, frames, &mut buf, &mut narrow);
             assert_eq!(general, narrow, "col2im at {h}x{w}, k {k}, s {s}, p {p}");

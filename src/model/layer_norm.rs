@@ -21,6 +21,7 @@
 use super::conv::{f32_data, on_flex_f32_with};
 use super::norm_act::{MIN_TASK_VALUES, lane_dot, lane_sum, sigmoid, with_vector_pair};
 use super::simd::vectorised;
+use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -86,7 +87,8 @@ impl FusedLayerNorm for Flex {
         let [gamma, beta] = [&gamma, &beta].map(|t| row_values(t, d));
         let xs: &[f32] = x.storage();
         let rows = xs.len() / d.max(1);
-        let mut y = vec![0f32; xs.len()];
+        // SAFETY: the blocks below cover `y`, and each row's values are written.
+        let mut y = unsafe { uninit_f32(xs.len()) };
         let mut stats = vec![(0f32, 0f32); rows];
         let per = block_rows(rows, d);
         y.par_chunks_mut(per * d)
@@ -135,7 +137,8 @@ impl FusedLayerNorm for Flex {
         let (xs, dy): (&[f32], &[f32]) = (x.storage(), grad.storage());
         let rows = xs.len() / d.max(1);
         let [mean, rstd] = [&mean, &rstd].map(|t| row_values(t, rows));
-        let mut dx = vec![0f32; xs.len()];
+        // SAFETY: the blocks below cover `dx`; pass 1 writes each row before pass 2 reads it.
+        let mut dx = unsafe { uninit_f32(xs.len()) };
         let per = block_rows(rows, d);
         // Per block: (dgamma, dbeta) over its rows.
         let partial: Vec<(Vec<f32>, Vec<f32>)> = dx

@@ -20,6 +20,7 @@
 
 use super::conv::{f32_data, on_flex_f32_with};
 use super::simd::vectorised;
+use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -112,7 +113,8 @@ impl FusedBatchNormSilu for Flex {
         let (xs, dy): (&[f32], &[f32]) = (x.storage(), grad.storage());
         let [gamma, beta, mean, variance] = [&gamma, &beta, &mean, &variance].map(channel_values);
         let n = xs.len();
-        let mut dx = vec![0f32; n];
+        // SAFETY: pass 1 below writes every plane of every channel, all of `dx`.
+        let mut dx = unsafe { uninit_f32(n) };
         let out = SendPtr(dx.as_mut_ptr());
         let sums: Vec<(f32, f32)> = shape
             .channel_tasks()
@@ -548,7 +550,8 @@ impl Planes {
     ) -> Vec<f32> {
         let [gamma, beta] = [gamma, beta].map(channel_values);
         assert_eq!(gamma.len(), self.channels, "gamma has the wrong length");
-        let mut y = vec![0f32; xs.len()];
+        // SAFETY: every plane of every channel, all of `y`, is written below.
+        let mut y = unsafe { uninit_f32(xs.len()) };
         let out = SendPtr(y.as_mut_ptr());
         self.channel_tasks().for_each(|c| {
             vectorised(
