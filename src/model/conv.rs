@@ -919,23 +919,33 @@ fn add_cols(g: &Geometry, cols: &[f32], frames: usize, buf: &mut Vec<f32>, dx: &
     }
 }
 
+/// The runs of `px` values that one frame's channel `c` occupies in a chunk's two layouts,
+/// frame by frame and channel by channel within each: `(c, range in [c_out, frames * px],
+/// range in [frames, c_out, px])`.
+fn channel_runs(
+    frames: usize,
+    c_out: usize,
+    px: usize,
+) -> impl Iterator<Item = (usize, std::ops::Range<usize>, std::ops::Range<usize>)> {
+    (0..frames).flat_map(move |f| {
+        (0..c_out).map(move |c| {
+            let (by_channel, by_frame) = (c * frames * px + f * px, (f * c_out + c) * px);
+            (c, by_channel..by_channel + px, by_frame..by_frame + px)
+        })
+    })
+}
+
 /// `[frames, c_out, pixels]` to `[c_out, frames * pixels]`, so a chunk of frames is one matrix.
 fn gather_channels(dy: &[f32], frames: usize, c_out: usize, px: usize, out: &mut [f32]) {
-    for f in 0..frames {
-        for c in 0..c_out {
-            let src = &dy[(f * c_out + c) * px..(f * c_out + c + 1) * px];
-            out[c * frames * px + f * px..c * frames * px + (f + 1) * px].copy_from_slice(src);
-        }
+    for (_, by_channel, by_frame) in channel_runs(frames, c_out, px) {
+        out[by_channel].copy_from_slice(&dy[by_frame]);
     }
 }
 
 /// The inverse of [`gather_channels`]: `[c_out, frames * pixels]` to `[frames, c_out, pixels]`.
 fn scatter_channels(y: &[f32], frames: usize, c_out: usize, px: usize, out: &mut [f32]) {
-    for f in 0..frames {
-        for c in 0..c_out {
-            out[(f * c_out + c) * px..(f * c_out + c + 1) * px]
-                .copy_from_slice(&y[c * frames * px + f * px..c * frames * px + (f + 1) * px]);
-        }
+    for (_, by_channel, by_frame) in channel_runs(frames, c_out, px) {
+        out[by_frame].copy_from_slice(&y[by_channel]);
     }
 }
 
@@ -943,18 +953,14 @@ fn scatter_channels(y: &[f32], frames: usize, c_out: usize, px: usize, out: &mut
 /// channel `o`): the same products as `norm_act`'s inference batch norm + SiLU, so the same
 /// bits, without a second pass over the output.
 fn scatter_channels_affine_silu(y: &[f32], frames: usize, px: usize, a: &Affine, out: &mut [f32]) {
-    let c_out = a.scale.len();
     vectorised(
         #[inline(always)]
         || {
-            for f in 0..frames {
-                for (c, (&scale, &shift)) in a.scale.iter().zip(&a.shift).enumerate() {
-                    let src = &y[c * frames * px + f * px..c * frames * px + (f + 1) * px];
-                    let dst = &mut out[(f * c_out + c) * px..(f * c_out + c + 1) * px];
-                    for (d, &v) in dst.iter_mut().zip(src) {
-                        let z = v * scale + shift;
-                        *d = z * sigmoid(z);
-                    }
+            for (c, by_channel, by_frame) in channel_runs(frames, a.scale.len(), px) {
+                let (scale, shift) = (a.scale[c], a.shift[c]);
+                for (d, &v) in out[by_frame].iter_mut().zip(&y[by_channel]) {
+                    let z = v * scale + shift;
+                    *d = z * sigmoid(z);
                 }
             }
         },
