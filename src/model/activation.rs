@@ -1,5 +1,6 @@
-//! SiLU and (log-)softmax over the last axis as single operations on the CPU (burn-flex), with
-//! their own backward registered with autodiff as a backend extension.
+//! SiLU, (log-)softmax over the last axis and the categorical latents' uniformly mixed
+//! log-softmax as single operations on the CPU (burn-flex), with their own backward registered
+//! with autodiff as a backend extension.
 //!
 //! burn builds these from generic tensor operations: SiLU as a sigmoid and a product, softmax
 //! on the autodiff device as max, subtract, exp, sum and divide, each a single-threaded pass
@@ -7,13 +8,17 @@
 //! passes again. They run on every feed-forward block (SiLU over 4 x d_model per token), every
 //! attention score and every categorical latent, in training and at each imagined step.
 //!
-//! Here each is one pass forward and one backward (element chunks or rows in parallel), with
-//! the vectorisable `exp` of [`norm_act`](super::norm_act). Rows are independent and each
-//! row's sums run in a fixed order, so results do not depend on the thread count. Other
-//! backends and dtypes run burn's own functions.
+//! Here SiLU and softmax are each one pass forward and one backward (element chunks or rows in
+//! parallel), with the vectorisable `exp` of [`norm_act`](super::norm_act). Rows are
+//! independent and each row's sums run in a fixed order, so results do not depend on the
+//! thread count. Other backends and dtypes run burn's own functions.
+//!
+//! The mixed log-softmax, `ln((1 - u) softmax(x) + u / n)`, was softmax and three more
+//! single-threaded passes (scale, shift, log), each with its own backward; here it is the
+//! softmax and one parallel pass forward, and one backward from the softmax's output.
 
 use super::conv::{f32_data, on_flex_f32};
-use super::norm_act::{exp, lane_sum, sigmoid};
+use super::norm_act::{exp, lane_sum, ln_positive, sigmoid};
 use super::simd::vectorised;
 use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
@@ -27,7 +32,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_e
 use burn::tensor::{Tensor, TensorData, activation};
 use rayon::prelude::*;
 
-/// SiLU and softmax over the last axis.
+/// SiLU, softmax over the last axis, and the latents' mixed log-softmax.
 #[backend_extension(Flex, Autodiff)]
 pub trait FusedActivation: Backend {
     /// `x σ(x)`.
@@ -42,6 +47,19 @@ pub trait FusedActivation: Backend {
         y: FloatTensor<Self>,
         grad: FloatTensor<Self>,
         log: bool,
+    ) -> FloatTensor<Self>;
+    /// `ln((1 - unimix) softmax(x) + unimix / n)` over a last axis of `n`: the log-probabilities
+    /// of the categorical latents with their uniform mixing.
+    fn fused_unimix_log_softmax(x: FloatTensor<Self>, unimix: f32) -> FloatTensor<Self>;
+    /// `ln((1 - unimix) p + unimix / n)` of probabilities `p` (the second half of
+    /// [`fused_unimix_log_softmax`](Self::fused_unimix_log_softmax)).
+    fn fused_unimix_log(p: FloatTensor<Self>, unimix: f32) -> FloatTensor<Self>;
+    /// The gradient of the logits under `ln((1 - unimix) softmax(x) + unimix / n)` from
+    /// `p = softmax(x)` and the gradient of the output.
+    fn fused_unimix_log_softmax_backward(
+        p: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        unimix: f32,
     ) -> FloatTensor<Self>;
 }
 
@@ -171,6 +189,70 @@ impl FusedActivation for Flex {
             });
         like(dx, &y)
     }
+
+    fn fused_unimix_log_softmax(x: FloatTensor<Self>, unimix: f32) -> FloatTensor<Self> {
+        Self::fused_unimix_log(Self::fused_softmax(x, false), unimix)
+    }
+
+    fn fused_unimix_log(p: FloatTensor<Self>, unimix: f32) -> FloatTensor<Self> {
+        let p = f32_data(&p);
+        let (keep, floor) = unimix_terms(&p, unimix);
+        let ps: &[f32] = p.storage();
+        // SAFETY: the chunks below cover `y` and write each float.
+        let mut y = unsafe { uninit_f32(ps.len()) };
+        y.par_chunks_mut(CHUNK)
+            .zip(ps.par_chunks(CHUNK))
+            .for_each(|(y, p)| {
+                vectorised(
+                    #[inline(always)]
+                    || {
+                        // `p keep + floor` >= floor > 0: inside `ln_positive`'s domain.
+                        for (y, &p) in y.iter_mut().zip(p) {
+                            *y = ln_positive(p * keep + floor);
+                        }
+                    },
+                )
+            });
+        like(y, &p)
+    }
+
+    fn fused_unimix_log_softmax_backward(
+        p: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        unimix: f32,
+    ) -> FloatTensor<Self> {
+        let (p, grad) = (f32_data(&p), f32_data(&grad));
+        same_shape(&p, &grad);
+        let d = last_dim(&p);
+        let (keep, floor) = unimix_terms(&p, unimix);
+        let (ps, dy): (&[f32], &[f32]) = (p.storage(), grad.storage());
+        // SAFETY: the chunks below cover `dx` and write each float.
+        let mut dx = unsafe { uninit_f32(ps.len()) };
+        let per = rows_per_task(d) * d;
+        dx.par_chunks_mut(per)
+            .zip(ps.par_chunks(per).zip(dy.par_chunks(per)))
+            .for_each(|(dx, (ps, dy))| {
+                let rows = dx.chunks_exact_mut(d).zip(ps.chunks_exact(d));
+                for ((dx, p), dy) in rows.zip(dy.chunks_exact(d)) {
+                    // h = dL/dp = keep g / q with q = keep p + floor; then the softmax's
+                    // backward: dx = p (h - Σ h p). `dx` holds h until Σ h p is known.
+                    let mut dot = 0f32;
+                    for ((h, &p), &g) in dx.iter_mut().zip(p).zip(dy) {
+                        *h = keep * g / (p * keep + floor);
+                        dot += *h * p;
+                    }
+                    for (dx, &p) in dx.iter_mut().zip(p) {
+                        *dx = p * (*dx - dot);
+                    }
+                }
+            });
+        like(dx, &p)
+    }
+}
+
+/// The mixture's `(1 - unimix, unimix / n)` for probabilities over a last axis of `n`.
+fn unimix_terms(p: &FlexTensor, unimix: f32) -> (f32, f32) {
+    (1.0 - unimix, unimix / last_dim(p) as f32)
 }
 
 #[derive(Debug)]
@@ -207,6 +289,26 @@ impl<B: Backend + FusedActivation> Backward<B, 1> for SoftmaxBackward {
         let (y, log) = ops.state;
         if let Some(node) = node_x {
             grads.register::<B>(node.id, B::fused_softmax_backward(y, grad, log));
+        }
+    }
+}
+
+#[derive(Debug)]
+struct UnimixLogSoftmaxBackward;
+
+impl<B: Backend + FusedActivation> Backward<B, 1> for UnimixLogSoftmaxBackward {
+    /// The softmax of the input, and the mixing weight.
+    type State = (B::FloatTensorPrimitive, f32);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_x] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (p, unimix) = ops.state;
+        if let Some(node) = node_x {
+            grads.register::<B>(
+                node.id,
+                B::fused_unimix_log_softmax_backward(p, grad, unimix),
+            );
         }
     }
 }
@@ -251,6 +353,36 @@ impl<B: Backend + FusedActivation, C: CheckpointStrategy> FusedActivation for Au
     ) -> FloatTensor<Self> {
         panic!("second-order gradients of the fused softmax are not implemented");
     }
+
+    // One backward for the pair, from the softmax's output.
+    fn fused_unimix_log_softmax(x: FloatTensor<Self>, unimix: f32) -> FloatTensor<Self> {
+        match UnimixLogSoftmaxBackward
+            .prepare::<C>([x.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let p = B::fused_softmax(x.into_primitive(), false);
+                let y = B::fused_unimix_log(p.clone(), unimix);
+                prep.finish((p, unimix), y)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::fused_unimix_log_softmax(x.into_primitive(), unimix))
+            }
+        }
+    }
+
+    fn fused_unimix_log(_p: FloatTensor<Self>, _unimix: f32) -> FloatTensor<Self> {
+        panic!("the unimix log is differentiated with its softmax: use fused_unimix_log_softmax");
+    }
+
+    fn fused_unimix_log_softmax_backward(
+        _p: FloatTensor<Self>,
+        _grad: FloatTensor<Self>,
+        _unimix: f32,
+    ) -> FloatTensor<Self> {
+        panic!("second-order gradients of the fused unimix softmax are not implemented");
+    }
 }
 
 /// `x σ(x)`, fused on flex (see the module doc).
@@ -289,6 +421,26 @@ pub fn log_softmax<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as FusedActivation>::fused_softmax(
         x.into_dispatch(),
         true,
+    ))
+}
+
+/// `ln((1 - unimix) softmax(x) + unimix / n)` over the last axis (of `n`), fused on flex:
+/// the log-probabilities of a categorical latent with its uniform floor (see
+/// [`unimix_log_probs`](super::latent::unimix_log_probs)).
+///
+/// # Shapes
+/// - `x`, output: `[..., n]`
+pub fn unimix_log_softmax<const D: usize>(x: Tensor<D>, unimix: f32) -> Tensor<D> {
+    if !on_flex_f32(&x) {
+        let classes = x.dims()[D - 1] as f32;
+        return activation::softmax(x, D - 1)
+            .mul_scalar(1.0 - unimix)
+            .add_scalar(unimix / classes)
+            .log();
+    }
+    Tensor::from_dispatch(<Dispatch as FusedActivation>::fused_unimix_log_softmax(
+        x.into_dispatch(),
+        unimix,
     ))
 }
 
@@ -364,6 +516,41 @@ mod tests {
         let scores = Tensor::<4>::random([2, 3, 5, 5], Distribution::Normal(0.0, 1.0), &device);
         let mask = super::super::transformer::causal_mask_bias(5, 0, &device);
         check(scores + mask.reshape([1, 1, 5, 5]), "softmax", softmax);
+    }
+
+    #[test]
+    fn the_unimix_log_softmax_matches_its_unfused_ops() {
+        let device = Device::flex().autodiff();
+        device.seed(19);
+        for (shape, unimix) in [
+            ([1, 1, 1], 0.01),
+            ([3, 5, 7], 0.01),
+            ([64, 32, 32], 0.01),
+            ([2, 9, 16], 0.3),
+        ] {
+            let x =
+                Tensor::<3>::random(shape, Distribution::Normal(0.0, 3.0), &device).require_grad();
+            let w = Tensor::<3>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+            let unfused = |x: Tensor<3>| {
+                activation::softmax(x, 2)
+                    .mul_scalar(1.0 - unimix)
+                    .add_scalar(unimix / shape[2] as f32)
+                    .log()
+            };
+            let (y, want) = (unimix_log_softmax(x.clone(), unimix), unfused(x.clone()));
+            let err = rel_err(y.clone().inner(), want.clone().inner());
+            assert!(err < 1e-5, "{shape:?} forward: {err}");
+            let g = x
+                .grad(&(y * w.clone()).sum().backward())
+                .expect("our gradient");
+            let g_want = x.grad(&(want * w).sum().backward()).expect("burn's");
+            let err = rel_err(g, g_want);
+            assert!(err < 1e-4, "{shape:?} gradient: {err}");
+            // Off the graph: the same values.
+            let plain = x.clone().inner();
+            let err = rel_err(unimix_log_softmax(plain.clone(), unimix), unfused(plain));
+            assert!(err < 1e-5, "{shape:?} without autodiff: {err}");
+        }
     }
 
     #[test]

@@ -1,9 +1,96 @@
 //! Categorical latents: uniform mixing, straight-through sampling, KL divergence and free bits.
 //!
 //! Distributions are carried as normalised log-probabilities over the last axis.
+//!
+//! Drawing from them is one pass on the CPU (burn-flex): burn's `categorical` is about ten
+//! single-threaded passes (exp, sum, divide, cumulative sum, compare, count, clamp, one-hot,
+//! then the straight-through sum), each over every class of every categorical, at every
+//! imagined step and in every encoding. Here each row walks its own cumulative sum against the
+//! same uniform draw, rows in parallel, and writes its one-hot row. Other backends and dtypes
+//! run burn's ops.
 
-use super::activation::{log_softmax, softmax};
-use burn::tensor::{Int, Tensor};
+use super::activation::{log_softmax, unimix_log_softmax};
+use super::conv::{SecondOrder, f32_data, on_flex_f32};
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::ops::{Backward, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::tensor::{Distribution, Int, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// One categorical draw per row, as a one-hot row.
+#[backend_extension(Flex, Autodiff)]
+pub trait FusedCategorical: Backend {
+    /// One-hot rows `[rows, classes]`: row `r` is class `i`, the number of classes whose
+    /// cumulative probability (of `exp(log_probs[r])`, normalised) is below `uniform[r]`, as
+    /// burn's `categorical` counts (clamped to the last class).
+    fn categorical_one_hot(
+        log_probs: FloatTensor<Self>,
+        uniform: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+}
+
+/// Rows per parallel task: about this many values.
+const CHUNK: usize = 1 << 14;
+
+impl FusedCategorical for Flex {
+    fn categorical_one_hot(
+        log_probs: FloatTensor<Self>,
+        uniform: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let (lp, u) = (f32_data(&log_probs), f32_data(&uniform));
+        let shape = lp.shape().to_vec();
+        let classes = *shape.last().expect("log-probabilities have a class axis");
+        let (lps, us): (&[f32], &[f32]) = (lp.storage(), u.storage());
+        let rows = lps.len().checked_div(classes).unwrap_or(0);
+        assert_eq!(us.len(), rows, "one uniform draw per categorical");
+        let mut out = vec![0f32; lps.len()];
+        if rows == 0 {
+            return FlexTensor::from_data(TensorData::new(out, shape));
+        }
+        let per = (CHUNK / classes).max(1);
+        out.par_chunks_mut(per * classes)
+            .zip(lps.par_chunks(per * classes).zip(us.par_chunks(per)))
+            .for_each(|(out, (lps, us))| {
+                let rows = out.chunks_exact_mut(classes).zip(lps.chunks_exact(classes));
+                for ((out, lp), &u) in rows.zip(us) {
+                    // `out` holds the probabilities until the class is known.
+                    for (o, &l) in out.iter_mut().zip(lp) {
+                        *o = l.exp();
+                    }
+                    let total: f32 = out.iter().sum();
+                    let mut cumulative = 0f32;
+                    let mut below = 0;
+                    for &p in out.iter() {
+                        cumulative += p / total;
+                        below += usize::from(cumulative < u);
+                    }
+                    out.fill(0.0);
+                    out[below.min(classes - 1)] = 1.0;
+                }
+            });
+        FlexTensor::from_data(TensorData::new(out, shape))
+    }
+}
+
+impl<B: Backend + FusedCategorical, C: CheckpointStrategy> FusedCategorical for Autodiff<B, C> {
+    // A draw has no gradient; the callers pass detached tensors, so the op is untracked.
+    fn categorical_one_hot(
+        log_probs: FloatTensor<Self>,
+        uniform: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let kind = SecondOrder
+            .prepare::<C>([log_probs.node(), uniform.node()])
+            .compute_bound()
+            .stateful();
+        let out = B::categorical_one_hot(log_probs.into_primitive(), uniform.into_primitive());
+        match kind {
+            OpsKind::Tracked(prep) => prep.finish((), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
 
 /// Log-probabilities of `(1 - unimix) * softmax(logits) + unimix / classes` over the last axis.
 ///
@@ -17,11 +104,7 @@ pub fn unimix_log_probs<const D: usize>(logits: Tensor<D>, unimix: f32) -> Tenso
     if unimix == 0.0 {
         return log_softmax(logits);
     }
-    let classes = logits.dims()[D - 1] as f32;
-    softmax(logits)
-        .mul_scalar(1.0 - unimix)
-        .add_scalar(unimix / classes)
-        .log()
+    unimix_log_softmax(logits, unimix)
 }
 
 /// Draws one class per categorical and returns `onehot + probs - sg(probs)`: the value is the
@@ -33,8 +116,13 @@ pub fn unimix_log_probs<const D: usize>(logits: Tensor<D>, unimix: f32) -> Tenso
 /// - `log_probs`: `[..., classes]`
 /// - output: `[..., classes]`
 pub fn straight_through_sample<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
+    let onehot = sample_one_hot(log_probs.clone().detach());
+    // Off the autodiff graph (imagination, acting) there is no gradient to carry, and the sum
+    // below would only add rounding to the one-hot value.
+    if !log_probs.is_tracked() {
+        return onehot;
+    }
     let probs = log_probs.exp();
-    let onehot = sample_one_hot(probs.clone().detach());
     onehot + probs.clone() - probs.detach()
 }
 
@@ -52,14 +140,32 @@ pub fn mode_one_hot<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
     onehot.reshape(shape)
 }
 
-/// One draw per row of `probs` (rows sum to one), as one-hot vectors.
-fn sample_one_hot<const D: usize>(probs: Tensor<D>) -> Tensor<D> {
-    let shape = probs.shape();
+/// One draw per row of `log_probs`, as one-hot vectors, fused on flex (see the module doc).
+/// Either path draws one uniform number per row from the device's generator, as burn's
+/// `categorical` does.
+fn sample_one_hot<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
+    let shape = log_probs.shape();
     let classes = shape[D - 1];
     let rows = shape.num_elements() / classes;
-    let index: Tensor<2, Int> = probs.reshape([rows, classes]).categorical(1);
-    let onehot: Tensor<2> = index.squeeze_dim::<1>(1).one_hot::<2>(classes).float();
+    if !on_flex_f32(&log_probs) {
+        return burn_one_hot(log_probs.exp(), rows, classes).reshape(shape);
+    }
+    let uniform = Tensor::<2>::random(
+        [rows, 1],
+        Distribution::Uniform(0.0, 1.0),
+        &log_probs.device(),
+    );
+    let onehot = Tensor::<2>::from_dispatch(<Dispatch as FusedCategorical>::categorical_one_hot(
+        log_probs.reshape([rows, classes]).into_dispatch(),
+        uniform.into_dispatch(),
+    ));
     onehot.reshape(shape)
+}
+
+/// burn's draw: one class per row of `probs` `[rows, classes]`, one-hot.
+fn burn_one_hot<const D: usize>(probs: Tensor<D>, rows: usize, classes: usize) -> Tensor<2> {
+    let index: Tensor<2, Int> = probs.reshape([rows, classes]).categorical(1);
+    index.squeeze_dim::<1>(1).one_hot::<2>(classes).float()
 }
 
 /// `KL(p || q)` per categorical, summed over classes (the last axis is kept with size 1).
@@ -170,7 +276,7 @@ mod tests {
         let probs = Tensor::<2>::from_data(burn::tensor::TensorData::new(p, [rows, 4]), &device);
         let mut uniform_hits = [0usize; 4];
         for _ in 0..400 {
-            let s = sample_one_hot(probs.clone())
+            let s = sample_one_hot(probs.clone().log())
                 .into_data()
                 .try_to_vec::<f32>()
                 .unwrap();
@@ -186,6 +292,79 @@ mod tests {
         }
         for h in uniform_hits {
             assert!((60..140).contains(&h), "uniform row: {uniform_hits:?}");
+        }
+    }
+
+    /// burn's `categorical`, step for step, with given uniform draws `[rows, 1]`.
+    fn burns_draw(log_probs: Tensor<2>, uniform: Tensor<2>) -> Tensor<2> {
+        let [_, classes] = log_probs.dims();
+        let probs = log_probs.exp();
+        let cumsum = (probs.clone() / probs.sum_dim(1)).cumsum(1);
+        let below = cumsum.lower(uniform).int().sum_dim(1).squeeze_dim::<1>(1);
+        below
+            .clamp(0, classes as i64 - 1)
+            .one_hot::<2>(classes)
+            .float()
+    }
+
+    #[test]
+    fn the_fused_draw_counts_as_burns_categorical_does() {
+        // The draws are given, not taken from the device's generator, which tests running at
+        // the same time share.
+        let (rows, classes) = (2048, 32);
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            let logits = Tensor::<2>::from_data(
+                TensorData::new(
+                    (0..rows * classes)
+                        .map(|i| ((i * 7919 % 1013) as f32 / 101.3 - 5.0) * 0.8)
+                        .collect::<Vec<f32>>(),
+                    [rows, classes],
+                ),
+                &device,
+            );
+            let log_probs = unimix_log_probs(logits, 0.01);
+            let uniform = Tensor::<2>::from_data(
+                TensorData::new(
+                    (0..rows)
+                        .map(|i| (i * 104_729 % 9973) as f32 / 9973.0)
+                        .collect::<Vec<f32>>(),
+                    [rows, 1],
+                ),
+                &device,
+            );
+            let fused =
+                Tensor::<2>::from_dispatch(<Dispatch as FusedCategorical>::categorical_one_hot(
+                    log_probs.clone().into_dispatch(),
+                    uniform.clone().into_dispatch(),
+                ));
+            let (fused, burns) = (
+                fused.into_data().try_to_vec::<f32>().unwrap(),
+                burns_draw(log_probs, uniform)
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap(),
+            );
+            let differ = fused
+                .chunks(classes)
+                .zip(burns.chunks(classes))
+                .filter(|(a, b)| a != b)
+                .count();
+            assert_eq!(differ, 0, "{differ} of {rows} rows drew another class");
+        }
+    }
+
+    #[test]
+    fn off_the_graph_a_sample_is_exactly_one_hot() {
+        let device = Device::flex();
+        device.seed(4);
+        let logits = Tensor::<3>::random([8, 4, 6], Distribution::Normal(0.0, 1.0), &device);
+        let values = straight_through_sample(unimix_log_probs(logits, 0.01))
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        for row in values.chunks(6) {
+            assert_eq!(row.iter().filter(|&&v| v == 1.0).count(), 1, "{row:?}");
+            assert_eq!(row.iter().filter(|&&v| v == 0.0).count(), 5, "{row:?}");
         }
     }
 

@@ -413,6 +413,37 @@ pub(super) fn exp(x: f32) -> f32 {
     p * f32::from_bits(t.to_bits().wrapping_add(127) << 23)
 }
 
+/// `ln x` for positive normal f32 `x` to about 2e-7 (absolute below 1, relative above),
+/// without branches or a libm call, so the loops that call it vectorise as [`exp`]'s do: libm's
+/// scalar `logf` was most of the latents' mixed log-softmax. `x = m 2^e` with `m` in
+/// `[√½, √2)` from the float's bits, then Cephes' `logf` polynomial in `m - 1`. NaN stays NaN;
+/// zero, negative, subnormal and infinite `x` are outside its domain.
+#[inline(always)]
+pub(super) fn ln_positive(x: f32) -> f32 {
+    let bits = x.to_bits();
+    // The mantissa as a float in [1, 2), and the unbiased exponent.
+    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    let e = ((bits >> 23) & 0xff) as i32 - 127;
+    let big = m >= std::f32::consts::SQRT_2;
+    let (m, e) = if big { (m * 0.5, e + 1) } else { (m, e) };
+    let e = e as f32;
+    let f = m - 1.0;
+    let z = f * f;
+    let p = 7.037_683_6e-2;
+    let p = p * f - 1.151_461e-1;
+    let p = p * f + 1.167_699_9e-1;
+    let p = p * f - 1.242_014_1e-1;
+    let p = p * f + 1.424_932_3e-1;
+    let p = p * f - 1.666_805_8e-1;
+    let p = p * f + 2.000_071_4e-1;
+    let p = p * f - 2.499_999_4e-1;
+    let p = p * f + 3.333_333e-1;
+    // ln 2 split as in `exp`, so e · 0.693359375 is exact.
+    let y = p * f * z + e * -2.121_944_4e-4 - 0.5 * z;
+    let ln = f + y + e * 0.693_359_4;
+    if x.is_nan() { x } else { ln }
+}
+
 /// Lanes of partial sums: a float sum in one accumulator is a serial chain the compiler may
 /// not reorder, so it would not vectorise.
 pub(super) const LANES: usize = 8;
@@ -660,6 +691,34 @@ mod tests {
                 assert!(err < 1e-4, "d{name} {b}x{c}x{h}x{w}: {err}");
             }
         }
+    }
+
+    #[test]
+    fn ln_is_close_to_libm() {
+        use std::f32::consts::SQRT_2;
+        let mut worst = 0f32;
+        let mut x = 1.2e-38f32;
+        while x < 3.0e38 {
+            for y in [
+                x,
+                x * 1.000_123,
+                x * SQRT_2 * 0.999_99,
+                x * SQRT_2 * 1.000_01,
+                x * 1.999_9,
+            ] {
+                let want = y.ln();
+                worst = worst.max((ln_positive(y) - want).abs() / want.abs().max(1.0));
+            }
+            x *= 1.37;
+        }
+        for i in 1..20_000 {
+            let y = i as f32 * 1e-4;
+            let want = y.ln();
+            worst = worst.max((ln_positive(y) - want).abs() / want.abs().max(1.0));
+        }
+        assert!(worst < 3e-7, "worst error {worst}");
+        assert_eq!(ln_positive(1.0), 0.0);
+        assert!(ln_positive(f32::NAN).is_nan());
     }
 
     #[test]
