@@ -10,12 +10,13 @@
 //! run burn's ops.
 
 use super::activation::{log_softmax, unimix_log_softmax};
-use super::conv::{SecondOrder, f32_data, on_flex_f32};
+use super::conv::{f32_data, on_flex_f32};
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
-use burn::backend::autodiff::ops::{Backward, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
+use burn::backend::{
+    Autodiff, AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension,
+};
 use burn::tensor::{Distribution, Int, Tensor, TensorData};
 use rayon::prelude::*;
 
@@ -75,20 +76,15 @@ impl FusedCategorical for Flex {
 }
 
 impl<B: Backend + FusedCategorical, C: CheckpointStrategy> FusedCategorical for Autodiff<B, C> {
-    // A draw has no gradient; the callers pass detached tensors, so the op is untracked.
+    // A draw has no gradient: the one-hot rows are a new, untracked leaf.
     fn categorical_one_hot(
         log_probs: FloatTensor<Self>,
         uniform: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
-        let kind = SecondOrder
-            .prepare::<C>([log_probs.node(), uniform.node()])
-            .compute_bound()
-            .stateful();
-        let out = B::categorical_one_hot(log_probs.into_primitive(), uniform.into_primitive());
-        match kind {
-            OpsKind::Tracked(prep) => prep.finish((), out),
-            OpsKind::UnTracked(prep) => prep.finish(out),
-        }
+        Self::from_inner(B::categorical_one_hot(
+            log_probs.into_primitive(),
+            uniform.into_primitive(),
+        ))
     }
 }
 
