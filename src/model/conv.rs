@@ -17,7 +17,11 @@
 //!
 //! A transposed convolution is the same three operations with the roles exchanged: its forward
 //! pass is the input gradient above, its input gradient is the convolution forward, and its
-//! weight gradient is the weight gradient above with input and output swapped.
+//! weight gradient is the weight gradient above with input and output swapped. Both of those
+//! build the columns of its output gradient, so its backward builds them once per chunk for the
+//! two products (`forward_and_weight_grad`). Where a chunk is one frame (the 64 x 64 layers),
+//! `[c_out, pixels]` is already that frame's layout, and the products read and write the
+//! tensors in place of a gather or scatter copy.
 //!
 //! [`conv2d`] and [`conv_transpose2d`] take burn's own modules, so parameters, initialisation
 //! and checkpoints are unchanged; other backends, other dtypes and shapes outside these
@@ -109,6 +113,17 @@ pub trait GemmConv: Backend {
         stride: usize,
         padding: usize,
     ) -> FloatTensor<Self>;
+    /// Both gradients of [`gemm_conv_transpose2d`](Self::gemm_conv_transpose2d) from its input
+    /// `x` `[b, c_in, h, w]`, `weight` `[c_in, c_out, k, k]` and the gradient of its output
+    /// `grad` `[b, c_out, h_out, w_out]`: `(dx, dweight)`, as `gemm_conv2d(grad, weight)` and
+    /// `gemm_conv_weight_grad(grad, x)` give them, with one im2col of `grad` for the two.
+    fn gemm_conv_transpose2d_grads(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
 }
 
 impl GemmConv for Flex {
@@ -175,6 +190,16 @@ impl GemmConv for Flex {
     ) -> FloatTensor<Self> {
         weight_grad(&x, &grad, kernel, stride, padding)
     }
+
+    fn gemm_conv_transpose2d_grads(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        forward_and_weight_grad(&grad, &weight, &x, stride, padding)
+    }
 }
 
 #[derive(Debug)]
@@ -233,6 +258,12 @@ impl<B: Backend + GemmConv> Backward<B, 2> for ConvTransposeBackward {
         let (x_state, w_state, stride, padding) = ops.state;
         let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
         let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(w_state);
+        if let (Some(nx), Some(nw)) = (&node_x, &node_w) {
+            let (dx, dw) = B::gemm_conv_transpose2d_grads(x, weight, grad, stride, padding);
+            grads.register::<B>(nx.id, dx);
+            grads.register::<B>(nw.id, dw);
+            return;
+        }
         if let Some(node) = node_x {
             // The transposed convolution's input gradient is the convolution of its output
             // gradient with the same weight.
@@ -379,6 +410,19 @@ impl<B: Backend + GemmConv, C: CheckpointStrategy> GemmConv for Autodiff<B, C> {
             OpsKind::Tracked(prep) => prep.finish((), out),
             OpsKind::UnTracked(prep) => prep.finish(out),
         }
+    }
+
+    fn gemm_conv_transpose2d_grads(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let _ = (x, weight, grad, stride, padding);
+        // Called by `ConvTransposeBackward` on the inner backend only; on this one it would be
+        // a second-order gradient.
+        panic!("second-order gradients of octorm's gemm kernels are not implemented");
     }
 }
 
@@ -942,6 +986,23 @@ fn gather_channels(dy: &[f32], frames: usize, c_out: usize, px: usize, out: &mut
     }
 }
 
+/// A chunk's `[frames, c_out, pixels]` as `[c_out, frames * pixels]`: gathered into `buf`, or
+/// `dy` itself for one frame, whose layout that already is (a copy the size of the tensor saved
+/// at the one-frame chunks of the 64 x 64 layers).
+fn by_channel<'a>(
+    dy: &'a [f32],
+    frames: usize,
+    c_out: usize,
+    px: usize,
+    buf: &'a mut [f32],
+) -> &'a [f32] {
+    if frames == 1 {
+        return dy;
+    }
+    gather_channels(dy, frames, c_out, px, buf);
+    &buf[..c_out * frames * px]
+}
+
 /// The inverse of [`gather_channels`]: `[c_out, frames * pixels]` to `[frames, c_out, pixels]`.
 fn scatter_channels(y: &[f32], frames: usize, c_out: usize, px: usize, out: &mut [f32]) {
     for (_, by_channel, by_frame) in channel_runs(frames, c_out, px) {
@@ -961,6 +1022,23 @@ fn scatter_channels_affine_silu(y: &[f32], frames: usize, px: usize, a: &Affine,
                 for (d, &v) in out[by_frame].iter_mut().zip(&y[by_channel]) {
                     let z = v * scale + shift;
                     *d = z * sigmoid(z);
+                }
+            }
+        },
+    )
+}
+
+/// [`scatter_channels_affine_silu`] of one frame, whose `[c_out, pixels]` is its own layout:
+/// the same products in place.
+fn affine_silu_in_place(y: &mut [f32], px: usize, a: &Affine) {
+    vectorised(
+        #[inline(always)]
+        || {
+            for (c, plane) in y.chunks_exact_mut(px).enumerate() {
+                let (scale, shift) = (a.scale[c], a.shift[c]);
+                for v in plane {
+                    let z = *v * scale + shift;
+                    *v = z * sigmoid(z);
                 }
             }
         },
@@ -1229,6 +1307,15 @@ fn forward(
                 let frames = y.len() / (c_out * px);
                 let n = frames * px;
                 fill_cols(&g, x, frames, cols, split);
+                if frames == 1 {
+                    // One frame's [c_out, px] is already its place in the output: the product
+                    // writes there, and the scatter, a copy as large as the output, goes.
+                    gemm_rm(c_out, n, taps, y, false, wt, taps, 1, cols, n, 1);
+                    if let Some(a) = affine {
+                        affine_silu_in_place(y, px, a);
+                    }
+                    return;
+                }
                 // Y [c_out, n] = W [c_out, taps] · cols [taps, n]
                 gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
                 match affine {
@@ -1278,9 +1365,9 @@ fn input_grad(
             |(gathered, cols, split), (dx, dy)| {
                 let frames = dy.len() / (c_out * px);
                 let n = frames * px;
-                gather_channels(dy, frames, c_out, px, gathered);
+                let dy = by_channel(dy, frames, c_out, px, gathered);
                 // cols [taps, n] = Wᵀ [taps, c_out] · dY [c_out, n]
-                gemm_rm(taps, n, c_out, cols, false, wt, 1, taps, gathered, n, 1);
+                gemm_rm(taps, n, c_out, cols, false, wt, 1, taps, dy, n, 1);
                 add_cols(&g, &cols[..taps * n], frames, split, dx);
             },
         );
@@ -1320,7 +1407,7 @@ fn weight_grad(
                 let dy = &dy[chunk * dy_chunk..((chunk + 1) * dy_chunk).min(dy.len())];
                 let frames = dy.len() / (c_out * px);
                 let n = frames * px;
-                gather_channels(dy, frames, c_out, px, &mut gathered);
+                let dy = by_channel(dy, frames, c_out, px, &mut gathered);
                 fill_cols(&g, x, frames, &mut cols, &mut split);
                 // dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps], into a column-major
                 // dW: gemm then keeps dY as its left operand and packs it, where a row-major
@@ -1329,7 +1416,7 @@ fn weight_grad(
                 // 64 -> 128, 25 -> 38 at the first layer; the same bits.
                 let dst = Strided::new(&mut acc, 1, c_out);
                 let lhs = Operand {
-                    data: &gathered,
+                    data: dy,
                     rs: n,
                     cs: 1,
                 };
@@ -1343,6 +1430,13 @@ fn weight_grad(
             acc
         })
         .collect();
+    let dw = sum_weight_grads(partial, c_out, taps);
+    FlexTensor::from_data(TensorData::new(dw, [c_out, c_in, k, k]))
+}
+
+/// The groups' column-major partial weight gradients summed in group order, as the row-major
+/// `[c_out, taps]` weight gradient.
+fn sum_weight_grads(partial: Vec<Vec<f32>>, c_out: usize, taps: usize) -> Vec<f32> {
     let mut sum = vec![0f32; c_out * taps];
     for p in partial {
         sum.iter_mut().zip(p).for_each(|(x, y)| *x += y);
@@ -1353,7 +1447,87 @@ fn weight_grad(
             dw[o * taps + tap] = v;
         }
     }
-    FlexTensor::from_data(TensorData::new(dw, [c_out, c_in, k, k]))
+    dw
+}
+
+/// [`forward`] of `x` with `weight` and [`weight_grad`] of `x` with `other` as the output
+/// gradient, chunk by chunk from one im2col of `x`: a transposed convolution's two gradients
+/// (`x` its output gradient, `other` its input), where the two had each built the columns. The
+/// chunks, groups and products are those of the two functions, so the same bits.
+fn forward_and_weight_grad(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    other: &FlexTensor,
+    stride: usize,
+    padding: usize,
+) -> (FlexTensor, FlexTensor) {
+    let [b, c_in, h, w] = dims4(x);
+    let [c_out, wc, k, _] = dims4(weight);
+    assert_eq!(wc, c_in, "the input has {c_in} channels, the weight {wc}");
+    let ho = (h + 2 * padding - k) / stride + 1;
+    let wo = (w + 2 * padding - k) / stride + 1;
+    assert_eq!(
+        dims4(other),
+        [b, c_out, ho, wo],
+        "the gradient's other operand does not fit the product"
+    );
+    let g = Geometry::new(c_in, [h, w], [ho, wo], k, stride, padding);
+    let (x, weight, other) = (f32_data(x), f32_data(weight), f32_data(other));
+    let (xs, wt, os): (&[f32], &[f32], &[f32]) = (x.storage(), weight.storage(), other.storage());
+    let fpc = g.frames_per_chunk(b);
+    let (taps, px) = (g.taps(), g.out_pixels());
+    let chunks = b.div_ceil(fpc);
+    let per_group = chunks.div_ceil(WEIGHT_GRAD_GROUPS).max(1);
+    let (x_chunk, y_chunk) = (fpc * c_in * h * w, fpc * c_out * px);
+    // SAFETY: every chunk of every group writes all `c_out * px` outputs of each of its frames.
+    let mut y = unsafe { uninit_f32(b * c_out * px) };
+    let partial: Vec<Vec<f32>> = y
+        .par_chunks_mut(per_group * y_chunk)
+        .enumerate()
+        .map(|(group, y)| {
+            let mut acc = vec![0f32; c_out * taps];
+            let mut gathered = vec![0f32; y_chunk];
+            let mut out = vec![0f32; y_chunk];
+            let mut cols = vec![0f32; taps * fpc * px];
+            let mut split = Vec::new();
+            let first = group * per_group;
+            for (i, y) in y.chunks_mut(y_chunk).enumerate() {
+                let chunk = first + i;
+                let x = &xs[chunk * x_chunk..((chunk + 1) * x_chunk).min(xs.len())];
+                let o = &os[chunk * y_chunk..((chunk + 1) * y_chunk).min(os.len())];
+                let frames = y.len() / (c_out * px);
+                let n = frames * px;
+                fill_cols(&g, x, frames, &mut cols, &mut split);
+                // As in `forward`: Y [c_out, n] = W [c_out, taps] · cols [taps, n].
+                if frames == 1 {
+                    gemm_rm(c_out, n, taps, y, false, wt, taps, 1, &cols, n, 1);
+                } else {
+                    gemm_rm(c_out, n, taps, &mut out, false, wt, taps, 1, &cols, n, 1);
+                    scatter_channels(&out[..c_out * n], frames, c_out, px, y);
+                }
+                // As in `weight_grad`: dW (column-major) += O [c_out, n] · colsᵀ [n, taps].
+                let o = by_channel(o, frames, c_out, px, &mut gathered);
+                let dst = Strided::new(&mut acc, 1, c_out);
+                let lhs = Operand {
+                    data: o,
+                    rs: n,
+                    cs: 1,
+                };
+                let rhs = Operand {
+                    data: &cols,
+                    rs: 1,
+                    cs: n,
+                };
+                gemm_strided(c_out, taps, n, dst, true, lhs, rhs, Threads::Calling);
+            }
+            acc
+        })
+        .collect();
+    let dw = sum_weight_grads(partial, c_out, taps);
+    (
+        FlexTensor::from_data(TensorData::new(y, [b, c_out, ho, wo])),
+        FlexTensor::from_data(TensorData::new(dw, [c_out, c_in, k, k])),
+    )
 }
 
 #[cfg(test)]
@@ -1487,6 +1661,46 @@ mod tests {
             col2im_frames(&g, &cols, frames, &mut buf, &mut general);
             col2im_small(&g, &cols, frames, &mut buf, &mut narrow);
             assert_eq!(general, narrow, "col2im at {h}x{w}, k {k}, s {s}, p {p}");
+        }
+    }
+
+    /// The transposed convolution's two gradients from one im2col have the bits of the two
+    /// passes they replace, at one-frame and many-frame chunks, one and several groups, even and
+    /// odd sides and a short last chunk.
+    #[test]
+    fn shared_im2col_gradients_match_the_separate_passes_bit_for_bit() {
+        let values = |n: usize, seed: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| (((i + seed) * 37) % 101) as f32 / 17.0 - 3.0)
+                .collect()
+        };
+        // (batch, c_in, c_out, [h, w]): 64 x 64 inputs chunk one frame at a time, 8 x 8 ones
+        // many; 70 frames at 8 x 8 make several groups and a short last chunk.
+        for (b, c_in, c_out, [h, w]) in [
+            (1, 3, 4, [32, 32]),
+            (9, 3, 2, [64, 64]),
+            (70, 4, 3, [8, 8]),
+            (5, 2, 3, [7, 9]),
+        ] {
+            let (k, s, p) = (4, 2, 1);
+            let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+            let tensor = |shape: [usize; 4], seed| {
+                let n = shape.iter().product();
+                FlexTensor::from_data(TensorData::new(values(n, seed), shape))
+            };
+            let x = tensor([b, c_in, h, w], 1);
+            let weight = tensor([c_out, c_in, k, k], 2);
+            let other = tensor([b, c_out, ho, wo], 3);
+            let (y, dw) = forward_and_weight_grad(&x, &weight, &other, s, p);
+            let y_alone = forward(&x, &weight, s, p, None);
+            let dw_alone = weight_grad(&x, &other, k, s, p);
+            let bits = |t: &FlexTensor| f32_data(t).storage::<f32>().to_vec();
+            assert_eq!(bits(&y), bits(&y_alone), "output, batch {b} at {h}x{w}");
+            assert_eq!(
+                bits(&dw),
+                bits(&dw_alone),
+                "weight gradient, batch {b} at {h}x{w}"
+            );
         }
     }
 
