@@ -1305,26 +1305,60 @@ fn forward(
             },
             |(cols, out, split), (y, x)| {
                 let frames = y.len() / (c_out * px);
-                let n = frames * px;
                 fill_cols(&g, x, frames, cols, split);
-                if frames == 1 {
-                    // One frame's [c_out, px] is already its place in the output: the product
-                    // writes there, and the scatter, a copy as large as the output, goes.
-                    gemm_rm(c_out, n, taps, y, false, wt, taps, 1, cols, n, 1);
-                    if let Some(a) = affine {
-                        affine_silu_in_place(y, px, a);
-                    }
-                    return;
-                }
-                // Y [c_out, n] = W [c_out, taps] · cols [taps, n]
-                gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
-                match affine {
-                    Some(a) => scatter_channels_affine_silu(&out[..c_out * n], frames, px, a, y),
-                    None => scatter_channels(&out[..c_out * n], frames, c_out, px, y),
-                }
+                product_into_frames(wt, cols, [c_out, taps, px], frames, out, affine, y);
             },
         );
     FlexTensor::from_data(TensorData::new(y, [b, c_out, ho, wo]))
+}
+
+/// One chunk's forward product `Y [c_out, n] = W [c_out, taps] · cols [taps, n]` laid out into
+/// its `frames` of `y` (`[frames, c_out, px]`), through `affine` where one is given: via the
+/// scratch `out` and a scatter, or for one frame, whose `[c_out, px]` is already its place in
+/// `y`, written there (the scatter, a copy as large as the output, goes).
+#[allow(clippy::too_many_arguments)]
+fn product_into_frames(
+    wt: &[f32],
+    cols: &[f32],
+    [c_out, taps, px]: [usize; 3],
+    frames: usize,
+    out: &mut [f32],
+    affine: Option<&Affine>,
+    y: &mut [f32],
+) {
+    let n = frames * px;
+    if frames == 1 {
+        gemm_rm(c_out, n, taps, y, false, wt, taps, 1, cols, n, 1);
+        if let Some(a) = affine {
+            affine_silu_in_place(y, px, a);
+        }
+        return;
+    }
+    gemm_rm(c_out, n, taps, out, false, wt, taps, 1, cols, n, 1);
+    match affine {
+        Some(a) => scatter_channels_affine_silu(&out[..c_out * n], frames, px, a, y),
+        None => scatter_channels(&out[..c_out * n], frames, c_out, px, y),
+    }
+}
+
+/// `dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps]` into the column-major `acc`
+/// (`acc[tap * c_out + o]`): gemm then keeps dY as its left operand and packs it, where a
+/// row-major dW had it transpose the problem and pack cols, 8 to 16 times larger. One 64-frame
+/// chunk, one thread: 59 -> 81 GFLOP/s at 32 -> 64, 73 -> 91 at 64 -> 128, 25 -> 38 at the
+/// first layer; the same bits.
+fn add_weight_grad(acc: &mut [f32], dy: &[f32], cols: &[f32], c_out: usize, taps: usize, n: usize) {
+    let dst = Strided::new(acc, 1, c_out);
+    let lhs = Operand {
+        data: dy,
+        rs: n,
+        cs: 1,
+    };
+    let rhs = Operand {
+        data: cols,
+        rs: 1,
+        cs: n,
+    };
+    gemm_strided(c_out, taps, n, dst, true, lhs, rhs, Threads::Calling);
 }
 
 fn input_grad(
@@ -1409,23 +1443,7 @@ fn weight_grad(
                 let n = frames * px;
                 let dy = by_channel(dy, frames, c_out, px, &mut gathered);
                 fill_cols(&g, x, frames, &mut cols, &mut split);
-                // dW [c_out, taps] += dY [c_out, n] · colsᵀ [n, taps], into a column-major
-                // dW: gemm then keeps dY as its left operand and packs it, where a row-major
-                // dW had it transpose the problem and pack cols, 8 to 16 times larger. One
-                // 64-frame chunk, one thread: 59 -> 81 GFLOP/s at 32 -> 64, 73 -> 91 at
-                // 64 -> 128, 25 -> 38 at the first layer; the same bits.
-                let dst = Strided::new(&mut acc, 1, c_out);
-                let lhs = Operand {
-                    data: dy,
-                    rs: n,
-                    cs: 1,
-                };
-                let rhs = Operand {
-                    data: &cols,
-                    rs: 1,
-                    cs: n,
-                };
-                gemm_strided(c_out, taps, n, dst, true, lhs, rhs, Threads::Calling);
+                add_weight_grad(&mut acc, dy, &cols, c_out, taps, n);
             }
             acc
         })
@@ -1498,27 +1516,9 @@ fn forward_and_weight_grad(
                 let frames = y.len() / (c_out * px);
                 let n = frames * px;
                 fill_cols(&g, x, frames, &mut cols, &mut split);
-                // As in `forward`: Y [c_out, n] = W [c_out, taps] · cols [taps, n].
-                if frames == 1 {
-                    gemm_rm(c_out, n, taps, y, false, wt, taps, 1, &cols, n, 1);
-                } else {
-                    gemm_rm(c_out, n, taps, &mut out, false, wt, taps, 1, &cols, n, 1);
-                    scatter_channels(&out[..c_out * n], frames, c_out, px, y);
-                }
-                // As in `weight_grad`: dW (column-major) += O [c_out, n] · colsᵀ [n, taps].
+                product_into_frames(wt, &cols, [c_out, taps, px], frames, &mut out, None, y);
                 let o = by_channel(o, frames, c_out, px, &mut gathered);
-                let dst = Strided::new(&mut acc, 1, c_out);
-                let lhs = Operand {
-                    data: o,
-                    rs: n,
-                    cs: 1,
-                };
-                let rhs = Operand {
-                    data: &cols,
-                    rs: 1,
-                    cs: n,
-                };
-                gemm_strided(c_out, taps, n, dst, true, lhs, rhs, Threads::Calling);
+                add_weight_grad(&mut acc, o, &cols, c_out, taps, n);
             }
             acc
         })
