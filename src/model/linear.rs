@@ -79,6 +79,14 @@ pub trait FusedLinear: Backend {
     -> FloatTensor<Self>;
     /// The column sums of `grad` `[rows, d_out]`: the bias's gradient `[d_out]`.
     fn fused_linear_bias_grad(grad: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// Columns `start..start + len` of `x · weight` (no bias), `[rows, len]`, reading those
+    /// columns of the weight in place. Off the autodiff graph only (no backward).
+    fn fused_linear_columns(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        start: usize,
+        len: usize,
+    ) -> FloatTensor<Self>;
 }
 
 impl FusedLinear for Flex {
@@ -138,6 +146,36 @@ impl FusedLinear for Flex {
         let [rows, d_out] = dims2(&g);
         let db = column_sums(g.storage(), rows, d_out);
         FlexTensor::from_data(TensorData::new(db, [d_out]))
+    }
+
+    fn fused_linear_columns(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        start: usize,
+        len: usize,
+    ) -> FloatTensor<Self> {
+        let (x, w) = (f32_data(&x), f32_data(&weight));
+        let ([rows, d_in], [wd, d_out]) = (dims2(&x), dims2(&w));
+        assert_eq!(
+            d_in, wd,
+            "the input has {d_in} features, the weight {wd} rows"
+        );
+        assert!(
+            start + len <= d_out,
+            "columns {start}..{} of a weight with {d_out}",
+            start + len
+        );
+        // The weight's rows from column `start` on, with their full stride: the block of
+        // columns as a strided matrix, no copy.
+        let y = product(
+            rows,
+            len,
+            d_in,
+            None,
+            Operand::rows(x.storage(), d_in),
+            Operand::rows(&w.storage::<f32>()[start..], d_out),
+        );
+        FlexTensor::from_data(TensorData::new(y, [rows, len]))
     }
 }
 
@@ -312,6 +350,18 @@ impl<B: Backend + FusedLinear, C: CheckpointStrategy> FusedLinear for Autodiff<B
             OpsKind::UnTracked(prep) => prep.finish(out),
         }
     }
+
+    fn fused_linear_columns(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        start: usize,
+        len: usize,
+    ) -> FloatTensor<Self> {
+        let _ = (x, weight, start, len);
+        // `linear_columns` takes the full product and a slice there: this kernel has no
+        // backward, and wrapping its result untracked would cut the gradient silently.
+        panic!("the column-block linear does not run on an autodiff device");
+    }
 }
 
 /// `layer.forward(x)` as one fused gemm wherever the device and dtype allow.
@@ -343,6 +393,54 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     });
     let mut out = dims;
     out[D - 1] = d_out;
+    y.reshape(out)
+}
+
+/// Columns `cols` of `linear(layer, x)`, for a bias-free layer: on flex off the autodiff graph
+/// only those columns' products are computed (a fused projection's part wanted alone); elsewhere,
+/// and for the few rows of the acting step, the whole product is sliced.
+///
+/// # Shapes
+/// - `x`: `[..., d_input]`
+/// - output: `[..., cols.len()]`
+pub fn linear_columns<const D: usize>(
+    layer: &Linear,
+    x: Tensor<D>,
+    cols: std::ops::Range<usize>,
+) -> Tensor<D> {
+    assert!(
+        layer.bias.is_none(),
+        "linear_columns takes a layer without bias"
+    );
+    let weight = layer.weight.val();
+    let dims = x.dims();
+    let rows: usize = dims[..D - 1].iter().product();
+    let [d_in, d_out] = weight.dims();
+    assert!(
+        cols.start <= cols.end && cols.end <= d_out,
+        "columns {cols:?} of a layer with {d_out} outputs"
+    );
+    let plain_flex = !x.device().is_autodiff() && on_flex_f32_with(&x, &weight);
+    if !plain_flex || rows <= FEW_ROWS {
+        let y = linear(layer, x);
+        let mut ranges: [std::ops::Range<usize>; D] = std::array::from_fn(|i| 0..dims[i]);
+        ranges[D - 1] = cols;
+        return y.slice(ranges);
+    }
+    assert_eq!(
+        dims[D - 1],
+        d_in,
+        "a linear layer of {d_in} inputs got {} features",
+        dims[D - 1]
+    );
+    let y = Tensor::<2>::from_dispatch(<Dispatch as FusedLinear>::fused_linear_columns(
+        x.reshape([rows, d_in]).into_dispatch(),
+        weight.into_dispatch(),
+        cols.start,
+        cols.len(),
+    ));
+    let mut out = dims;
+    out[D - 1] = cols.len();
     y.reshape(out)
 }
 
@@ -639,6 +737,30 @@ mod tests {
 
     /// The few-rows product's parts are summed in one order whatever the thread count, and the
     /// AVX2 path gives the baseline's bits.
+    /// A block of columns computed alone equals that block of the whole product, on flex
+    /// (gemm rows and the few rows of acting) and on the autodiff device (the sliced product).
+    #[test]
+    fn column_blocks_match_the_whole_product() {
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            let layer = LinearConfig::new(24, 48).with_bias(false).init(&device);
+            for lead in [[37, 1], [3, 1], [5, 7]] {
+                let x = Tensor::<3>::random(
+                    [lead[0], lead[1], 24],
+                    Distribution::Normal(0.0, 1.0),
+                    &device,
+                );
+                let whole = linear(&layer, x.clone());
+                for cols in [0..16, 32..48, 5..29] {
+                    let part = linear_columns(&layer, x.clone(), cols.clone());
+                    let expected = whole.clone().slice([0..lead[0], 0..lead[1], cols.clone()]);
+                    assert_eq!(part.dims(), expected.dims());
+                    let e = max_rel(&flat(part), &flat(expected));
+                    assert!(e < 1e-6, "{lead:?} {cols:?} on {device:?}: {e}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn few_rows_product_does_not_depend_on_the_pool_or_the_vector_width() {
         let (m, k, n) = (3, 4 * (PART_FLOATS / 96) + 5, 96);

@@ -16,7 +16,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::activation::softmax;
 use super::layer_norm::layer_norm;
 use super::layers::{BLOCK_NORM_EPS, FeedForward};
-use super::linear::linear;
+use super::linear::{linear, linear_columns};
 
 /// Added to attention scores of masked positions; far below any real score, yet finite so that
 /// a fully masked row could never turn into NaN.
@@ -85,6 +85,16 @@ impl AttentionBlock {
     /// - `mask_bias`: `[len, len]`, added to the scores (0 or a large negative number)
     /// - output: `[sequences, len, d_model]`
     pub fn forward(&self, x: Tensor<3>, mask_bias: Option<Tensor<2>>) -> Tensor<3> {
+        let [_, len, d] = x.dims();
+        if len == 1 && mask_bias.is_none() && !x.device().is_autodiff() {
+            // A single position (the spatial block over the visual-only model's one token)
+            // attends only to itself: its softmax weight is exactly 1, and off the autodiff
+            // device no dropout applies to it, so the attention's output is the position's
+            // value. Only the value part of the projection is computed: no queries, keys,
+            // scores or head split (about a third of a 512-row block's 5 ms in imagination).
+            let v = linear_columns(&self.qkv, x.clone(), 2 * d..3 * d);
+            return self.output(x, v);
+        }
         self.forward_with_cache(x, |k, v| (k, v), mask_bias)
     }
 
@@ -165,6 +175,15 @@ impl AttentionBlock {
         }
         let weights = self.attn_dropout.forward(softmax(scores));
         let context = weights.matmul(v).swap_dims(1, 2).reshape([s, l, h * dk]);
+        self.output(residual, context)
+    }
+
+    /// Output projection of the attention's `context`, residual with `residual`, norm and
+    /// feed-forward.
+    ///
+    /// # Shapes
+    /// - `residual`, `context`, output: `[sequences, len, d_model]`
+    fn output(&self, residual: Tensor<3>, context: Tensor<3>) -> Tensor<3> {
         let y = self.out_dropout.forward(linear(&self.out, context));
         self.ffn
             .forward(layer_norm(&self.norm, BLOCK_NORM_EPS, residual + y))
@@ -533,6 +552,43 @@ mod tests {
         assert_eq!(leading.dims(), [5, 1, 16]);
         let diff = (full - leading).abs().max().into_scalar::<f32>();
         assert!(diff < 1e-5, "max abs diff {diff}");
+    }
+
+    /// A block over a single position (off the autodiff device: only the value product) gives
+    /// what the whole attention gives, its weight being exactly 1; on the autodiff device the
+    /// block runs the whole attention, so every projection still gets its gradient.
+    #[test]
+    fn a_single_position_block_matches_the_whole_attention() {
+        let device = Device::flex();
+        device.seed(6);
+        let block = AttentionBlockConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+        }
+        .init(&device);
+        for rows in [2, 9] {
+            let x = Tensor::<3>::random([rows, 1, 16], Distribution::Normal(0.0, 1.0), &device);
+            let short = block.forward(x.clone(), None);
+            let whole = block.forward_with_cache(x, |k, v| (k, v), None);
+            let diff = (short - whole).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-6, "{rows} rows: max abs diff {diff}");
+        }
+        let train = Device::flex().autodiff();
+        let block = AttentionBlockConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.0,
+        }
+        .init(&train);
+        let x = Tensor::<3>::random([9, 1, 16], Distribution::Normal(0.0, 1.0), &train);
+        let grads = block.forward(x, None).sum().backward();
+        assert!(
+            block.qkv.weight.grad(&grads).is_some(),
+            "the projection got no gradient on the training device"
+        );
     }
 
     #[test]
