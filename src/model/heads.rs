@@ -151,7 +151,10 @@ impl QueryHeadConfig {
 
 /// A learned query token prepended to the tokens of one step; one attention block (no mask) runs
 /// over them and the query's output is mapped to the head's outputs. Reading all K+1 tokens this
-/// way lets reward and termination depend on every object and the frame at once.
+/// way lets reward and termination depend on every object and the frame at once. Off the
+/// autodiff device (imagination, acting) the block takes the query as one token shared by every
+/// sequence ([`AttentionBlock::forward_shared_query`]): the same outputs, without projecting the
+/// query once per sequence or the tokens' unused queries (0.92-0.94 of an imagination's time).
 #[derive(Module, Debug)]
 pub struct QueryHead {
     query: Param<Tensor<1>>,
@@ -166,9 +169,51 @@ impl QueryHead {
     /// - output: `[batch, time, d_output]`
     pub fn forward(&self, hidden: Tensor<4>) -> Tensor<3> {
         let [b, t, n, d] = hidden.dims();
+        if !hidden.device().is_autodiff() {
+            // Imagination and acting: the query's projections once, not once per sequence.
+            let own = self
+                .block
+                .forward_shared_query(self.query.val(), hidden.reshape([b * t, n, d]));
+            return linear(&self.out, own.reshape([b, t, d]));
+        }
         let query = self.query.val().reshape([1, 1, d]).expand([b * t, 1, d]);
         let tokens = Tensor::cat(vec![query, hidden.reshape([b * t, n, d])], 1);
         let own = self.block.forward_leading(tokens, 1).reshape([b, t, d]);
         linear(&self.out, own)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    /// Off the autodiff device the head takes the shared-query path; it reads what the block
+    /// over `[query, tokens]` reads.
+    #[test]
+    fn the_inference_path_reads_what_the_whole_block_reads() {
+        let device = Device::flex();
+        device.seed(8);
+        let head = QueryHeadConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+            d_output: 5,
+        }
+        .init(&device);
+        let [b, t, n, d] = [3, 2, 3, 16];
+        let hidden = Tensor::<4>::random([b, t, n, d], Distribution::Normal(0.0, 1.0), &device);
+        let query = head.query.val().reshape([1, 1, d]).expand([b * t, 1, d]);
+        let tokens = Tensor::cat(vec![query, hidden.clone().reshape([b * t, n, d])], 1);
+        let whole = linear(
+            &head.out,
+            head.block.forward_leading(tokens, 1).reshape([b, t, d]),
+        );
+        let diff = (head.forward(hidden) - whole)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(diff < 1e-5, "max abs diff {diff}");
     }
 }

@@ -135,6 +135,52 @@ impl AttentionBlock {
         self.attend(x.slice([0..s, 0..n_out, 0..d]), q, k, v, None)
     }
 
+    /// [`forward_leading`](Self::forward_leading)`(cat([query, tokens]), 1)` for one `query` shared
+    /// by every sequence (a query-token head's learned token), off the autodiff device: the
+    /// query's projections are computed once instead of once per sequence, the tokens' queries
+    /// not at all, and its scores and weighted sum are per-head dot products and sums instead
+    /// of one tiny matmul per sequence and head. The same products up to their rounding.
+    ///
+    /// # Shapes
+    /// - `query`: `[d_model]`
+    /// - `tokens`: `[sequences, len, d_model]`
+    /// - output: `[sequences, 1, d_model]`
+    ///
+    /// # Panics
+    /// On the autodiff device, where this path would skip the attention weights' dropout.
+    pub fn forward_shared_query(&self, query: Tensor<1>, tokens: Tensor<3>) -> Tensor<3> {
+        assert!(
+            !tokens.device().is_autodiff(),
+            "forward_shared_query runs off the autodiff device only"
+        );
+        let [s, n, d] = tokens.dims();
+        let (h, dk) = (self.num_heads, d / self.num_heads);
+        let scale = 1.0 / (dk as f32).sqrt();
+        let own = linear(&self.qkv, query.clone().reshape([1, d]));
+        let q = own.clone().slice([0..1, 0..d]).reshape([1, 1, h, dk]);
+        let k0 = own.clone().slice([0..1, d..2 * d]).reshape([1, 1, h, dk]);
+        let v0 = own.slice([0..1, 2 * d..3 * d]).reshape([1, 1, h, dk]);
+        let kv = linear_columns(&self.qkv, tokens, d..3 * d);
+        let k = kv.clone().slice([0..s, 0..n, 0..d]).reshape([s, n, h, dk]);
+        let v = kv.slice([0..s, 0..n, d..2 * d]).reshape([s, n, h, dk]);
+        // Scores `[s, 1 + n, h]`: the query's own, the same for every sequence, then the tokens'.
+        let own_score = (q.clone() * k0)
+            .sum_dim(3)
+            .reshape([1, 1, h])
+            .expand([s, 1, h]);
+        let scores = (k * q).sum_dim(3).reshape([s, n, h]);
+        let scores = Tensor::cat(vec![own_score, scores], 1).mul_scalar(scale);
+        let weights = softmax(scores.swap_dims(1, 2)).swap_dims(1, 2);
+        let w0 = weights
+            .clone()
+            .slice([0..s, 0..1, 0..h])
+            .reshape([s, 1, h, 1]);
+        let wt = weights.slice([0..s, 1..1 + n, 0..h]).reshape([s, n, h, 1]);
+        let context = (w0 * v0 + (wt * v).sum_dim(1)).reshape([s, 1, d]);
+        let residual = query.reshape([1, 1, d]).expand([s, 1, d]);
+        self.output(residual, context)
+    }
+
     /// Queries, keys and values, `[sequences, heads, len, head_dim]` each.
     fn project(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [s, l, d] = x.dims();
@@ -533,6 +579,37 @@ mod tests {
             allowed,
             vec![true, true, true, true, false, true, true, true, true, true]
         );
+    }
+
+    /// One query shared by every sequence, off the autodiff device, gives what the leading
+    /// output of the block over `[query, tokens]` gives.
+    #[test]
+    fn a_shared_query_matches_the_leading_output() {
+        let device = Device::flex();
+        device.seed(5);
+        let block = AttentionBlockConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+        }
+        .init(&device);
+        let query = Tensor::<1>::random([16], Distribution::Normal(0.0, 1.0), &device);
+        for (s, n) in [(7, 1), (5, 3)] {
+            let tokens = Tensor::<3>::random([s, n, 16], Distribution::Normal(0.0, 1.0), &device);
+            let all = Tensor::cat(
+                vec![
+                    query.clone().reshape([1, 1, 16]).expand([s, 1, 16]),
+                    tokens.clone(),
+                ],
+                1,
+            );
+            let leading = block.forward_leading(all, 1);
+            let shared = block.forward_shared_query(query.clone(), tokens);
+            assert_eq!(shared.dims(), [s, 1, 16]);
+            let diff = (leading - shared).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "{s} x {n}: max abs diff {diff}");
+        }
     }
 
     #[test]
