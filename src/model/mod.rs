@@ -29,6 +29,7 @@ pub mod adam;
 pub mod bench;
 pub mod config;
 pub mod conv;
+pub mod decode_attention;
 pub mod error;
 pub mod heads;
 pub mod latent;

@@ -14,6 +14,7 @@ use burn::nn::{
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::activation::softmax;
+use super::decode_attention::decode_attention;
 use super::layer_norm::layer_norm;
 use super::layers::{BLOCK_NORM_EPS, FeedForward};
 use super::linear::{linear, linear_columns};
@@ -179,6 +180,38 @@ impl AttentionBlock {
         let context = (w0 * v0 + (wt * v).sum_dim(1)).reshape([s, 1, d]);
         let residual = query.reshape([1, 1, d]).expand([s, 1, d]);
         self.output(residual, context)
+    }
+
+    /// One new position per sequence over the positions `store` holds (incremental decoding
+    /// off the autodiff device): `store` takes the new keys and values and returns the whole
+    /// cache buffers and how many positions they hold. On flex the attention is one fused pass
+    /// over the buffers in place ([`decode_attention`]); elsewhere burn's ops over the held
+    /// positions, as [`forward_with_cache`](Self::forward_with_cache) runs them.
+    ///
+    /// # Shapes
+    /// - `x`: `[sequences, 1, d_model]`
+    /// - `store`: takes `[sequences, heads, 1, head_dim]` twice, returns
+    ///   `[sequences, heads, capacity, head_dim]` twice and the positions held
+    /// - output: `[sequences, 1, d_model]`
+    pub fn forward_decode(
+        &self,
+        x: Tensor<3>,
+        store: impl FnOnce(Tensor<4>, Tensor<4>) -> (Tensor<4>, Tensor<4>, usize),
+    ) -> Tensor<3> {
+        let [s, l, d] = x.dims();
+        assert_eq!(l, 1, "decoding takes one new position per sequence");
+        let h = self.num_heads;
+        let qkv = linear(&self.qkv, x.clone());
+        let split = |t: Tensor<3>| t.reshape([s, l, h, d / h]).swap_dims(1, 2);
+        let k = split(qkv.clone().slice([0..s, 0..l, d..2 * d]));
+        let v = split(qkv.clone().slice([0..s, 0..l, 2 * d..3 * d]));
+        let (keys, values, len) = store(k, v);
+        if let Some(context) = decode_attention(&qkv, &keys, &values, len) {
+            return self.output(x, context);
+        }
+        let q = split(qkv.slice([0..s, 0..l, 0..d]));
+        let held = [0..s, 0..h, 0..len, 0..d / h];
+        self.attend(x, q, keys.slice(held.clone()), values.slice(held), None)
     }
 
     /// Queries, keys and values, `[sequences, heads, len, head_dim]` each.
@@ -418,6 +451,21 @@ impl KvCache {
         v: Tensor<4>,
         max_seq_len: usize,
     ) -> KeyValues {
+        let (ck, cv, held) = self.append_buffers(layer, k, v, max_seq_len);
+        let [s, h, _, dk] = ck.dims();
+        let held = [0..s, 0..h, 0..held, 0..dk];
+        (ck.slice(held.clone()), cv.slice(held))
+    }
+
+    /// [`append`](Self::append), returning the whole buffers and the positions they hold (for
+    /// the fused decode attention, which reads them in place).
+    fn append_buffers(
+        &mut self,
+        layer: usize,
+        k: Tensor<4>,
+        v: Tensor<4>,
+        max_seq_len: usize,
+    ) -> (Tensor<4>, Tensor<4>, usize) {
         let [s, h, t, dk] = k.dims();
         let start = self.len;
         let capacity = match self.room {
@@ -460,10 +508,8 @@ impl KvCache {
                 (pk.slice_assign(at.clone(), k), pv.slice_assign(at, v))
             }
         };
-        let held = [0..s, 0..h, 0..start + t, 0..dk];
-        let out = (ck.clone().slice(held.clone()), cv.clone().slice(held));
-        *slot = Some((ck, cv));
-        out
+        *slot = Some((ck.clone(), cv.clone()));
+        (ck, cv, start + t)
     }
 }
 
@@ -534,11 +580,17 @@ impl SpatialTemporalTransformer {
                 .forward(x.reshape([b * t, n, d]), None)
                 .reshape([b, t, n, d]);
             let streams = x.swap_dims(1, 2).reshape([b * n, t, d]);
-            let y = layer.temporal.forward_with_cache(
-                streams,
-                |k, v| cache.append(i, k, v, self.max_seq_len),
-                mask.clone(),
-            );
+            let y = if t == 1 && !device.is_autodiff() {
+                layer.temporal.forward_decode(streams, |k, v| {
+                    cache.append_buffers(i, k, v, self.max_seq_len)
+                })
+            } else {
+                layer.temporal.forward_with_cache(
+                    streams,
+                    |k, v| cache.append(i, k, v, self.max_seq_len),
+                    mask.clone(),
+                )
+            };
             x = y.reshape([b, n, t, d]).swap_dims(1, 2);
         }
         cache.len += t;
@@ -579,6 +631,49 @@ mod tests {
             allowed,
             vec![true, true, true, true, false, true, true, true, true, true]
         );
+    }
+
+    /// Decoding one position over a cache's buffers (the fused pass on flex) gives what the
+    /// block over the held keys and values gives, for a cache just started and one with room
+    /// left after the held positions.
+    #[test]
+    fn decoding_over_the_cache_buffers_matches_the_block() {
+        let device = Device::flex();
+        device.seed(9);
+        let block = AttentionBlockConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+        }
+        .init(&device);
+        let (s, h, dk, cap) = (19, 4, 4, 7);
+        for held in [0, 3, 6] {
+            let random =
+                || Tensor::<4>::random([s, h, cap, dk], Distribution::Normal(0.0, 1.0), &device);
+            let (keys, values) = (random(), random());
+            let x = Tensor::<3>::random([s, 1, 16], Distribution::Normal(0.0, 1.0), &device);
+            let before = [0..s, 0..h, 0..held, 0..dk];
+            let (pk, pv) = (
+                keys.clone().slice(before.clone()),
+                values.clone().slice(before),
+            );
+            let whole = block.forward_with_cache(
+                x.clone(),
+                |k, v| (Tensor::cat(vec![pk, k], 2), Tensor::cat(vec![pv, v], 2)),
+                None,
+            );
+            let at = [0..s, 0..h, held..held + 1, 0..dk];
+            let decoded = block.forward_decode(x, |k, v| {
+                (
+                    keys.slice_assign(at.clone(), k),
+                    values.slice_assign(at, v),
+                    held + 1,
+                )
+            });
+            let diff = (whole - decoded).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "{held} held: max abs diff {diff}");
+        }
     }
 
     /// One query shared by every sequence, off the autodiff device, gives what the leading
