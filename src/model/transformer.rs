@@ -619,6 +619,17 @@ mod tests {
         (a - b).abs().max().into_scalar::<f32>()
     }
 
+    /// An attention block of width 16 with 4 heads, the tests' size.
+    fn small_block(device: &Device) -> AttentionBlock {
+        AttentionBlockConfig {
+            d_model: 16,
+            num_heads: 4,
+            ffn_hidden: 32,
+            dropout: 0.1,
+        }
+        .init(device)
+    }
+
     #[test]
     fn mask_bias_is_causal_with_offset() {
         let device = Device::flex();
@@ -640,13 +651,7 @@ mod tests {
     fn decoding_over_the_cache_buffers_matches_the_block() {
         let device = Device::flex();
         device.seed(9);
-        let block = AttentionBlockConfig {
-            d_model: 16,
-            num_heads: 4,
-            ffn_hidden: 32,
-            dropout: 0.1,
-        }
-        .init(&device);
+        let block = small_block(&device);
         let (s, h, dk, cap) = (19, 4, 4, 7);
         for held in [0, 3, 6] {
             let random =
@@ -682,13 +687,7 @@ mod tests {
     fn a_shared_query_matches_the_leading_output() {
         let device = Device::flex();
         device.seed(5);
-        let block = AttentionBlockConfig {
-            d_model: 16,
-            num_heads: 4,
-            ffn_hidden: 32,
-            dropout: 0.1,
-        }
-        .init(&device);
+        let block = small_block(&device);
         let query = Tensor::<1>::random([16], Distribution::Normal(0.0, 1.0), &device);
         for (s, n) in [(7, 1), (5, 3)] {
             let tokens = Tensor::<3>::random([s, n, 16], Distribution::Normal(0.0, 1.0), &device);
@@ -711,13 +710,7 @@ mod tests {
     fn leading_outputs_match_the_full_block() {
         let device = Device::flex();
         device.seed(4);
-        let block = AttentionBlockConfig {
-            d_model: 16,
-            num_heads: 4,
-            ffn_hidden: 32,
-            dropout: 0.1,
-        }
-        .init(&device);
+        let block = small_block(&device);
         let x = Tensor::<3>::random([5, 4, 16], Distribution::Normal(0.0, 1.0), &device);
         let full = block.forward(x.clone(), None).slice([0..5, 0..1]);
         let leading = block.forward_leading(x, 1);
@@ -733,13 +726,7 @@ mod tests {
     fn a_single_position_block_matches_the_whole_attention() {
         let device = Device::flex();
         device.seed(6);
-        let block = AttentionBlockConfig {
-            d_model: 16,
-            num_heads: 4,
-            ffn_hidden: 32,
-            dropout: 0.1,
-        }
-        .init(&device);
+        let block = small_block(&device);
         for rows in [2, 9] {
             let x = Tensor::<3>::random([rows, 1, 16], Distribution::Normal(0.0, 1.0), &device);
             let short = block.forward(x.clone(), None);
