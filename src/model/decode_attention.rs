@@ -15,7 +15,7 @@
 //! match burn's ops up to the products' rounding (a test checks < 1e-5). Other backends, and the
 //! autodiff device (whose attention weights take dropout), run burn's ops.
 
-use super::conv::f32_data;
+use super::conv::{f32_data, on_flex_f32_with};
 use super::norm_act::{exp, lane_dot, lane_sum};
 use super::simd::vectorised;
 use crate::alloc::uninit_f32;
@@ -147,13 +147,11 @@ pub fn decode_attention(
     values: &Tensor<4>,
     len: usize,
 ) -> Option<Tensor<3>> {
-    let device = qkv.device();
-    let flex = device == burn::tensor::Device::flex() && !device.is_autodiff();
-    let same = keys.device() == device && values.device() == device;
-    let f32s = [qkv.dtype(), keys.dtype(), values.dtype()]
-        .iter()
-        .all(|&t| t == DType::F32);
-    if !(flex && same && f32s) {
+    let runs = !qkv.device().is_autodiff()
+        && on_flex_f32_with(keys, qkv)
+        && on_flex_f32_with(values, qkv)
+        && qkv.dtype() == DType::F32;
+    if !runs {
         return None;
     }
     let [s, l, three_d] = qkv.dims();

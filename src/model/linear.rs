@@ -735,8 +735,6 @@ mod tests {
         assert!(max_rel(&flat(ours), &flat(theirs)) < 1e-5);
     }
 
-    /// The few-rows product's parts are summed in one order whatever the thread count, and the
-    /// AVX2 path gives the baseline's bits.
     /// A block of columns computed alone equals that block of the whole product, on flex
     /// (gemm rows and the few rows of acting) and on the autodiff device (the sliced product).
     #[test]
@@ -761,6 +759,8 @@ mod tests {
         }
     }
 
+    /// The few-rows product's parts are summed in one order whatever the thread count, and the
+    /// AVX2 path gives the baseline's bits.
     #[test]
     fn few_rows_product_does_not_depend_on_the_pool_or_the_vector_width() {
         let (m, k, n) = (3, 4 * (PART_FLOATS / 96) + 5, 96);

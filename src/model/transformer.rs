@@ -200,35 +200,38 @@ impl AttentionBlock {
     ) -> Tensor<3> {
         let [s, l, d] = x.dims();
         assert_eq!(l, 1, "decoding takes one new position per sequence");
-        let h = self.num_heads;
         let qkv = linear(&self.qkv, x.clone());
-        let split = |t: Tensor<3>| t.reshape([s, l, h, d / h]).swap_dims(1, 2);
-        let k = split(qkv.clone().slice([0..s, 0..l, d..2 * d]));
-        let v = split(qkv.clone().slice([0..s, 0..l, 2 * d..3 * d]));
+        let k = self.split_heads(qkv.clone().slice([0..s, 0..l, d..2 * d]));
+        let v = self.split_heads(qkv.clone().slice([0..s, 0..l, 2 * d..3 * d]));
         let (keys, values, len) = store(k, v);
         if let Some(context) = decode_attention(&qkv, &keys, &values, len) {
             return self.output(x, context);
         }
-        let q = split(qkv.slice([0..s, 0..l, 0..d]));
-        let held = [0..s, 0..h, 0..len, 0..d / h];
+        let q = self.split_heads(qkv.slice([0..s, 0..l, 0..d]));
+        let held = [0..s, 0..self.num_heads, 0..len, 0..d / self.num_heads];
         self.attend(x, q, keys.slice(held.clone()), values.slice(held), None)
     }
 
     /// Queries, keys and values, `[sequences, heads, len, head_dim]` each.
     fn project(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let [s, l, d] = x.dims();
+        let [_, _, d] = x.dims();
         assert_eq!(
             d, self.d_model,
             "attention input has width {d}, expected {}",
             self.d_model
         );
-        let h = self.num_heads;
-        let split = |t: Tensor<3>| t.reshape([s, l, h, d / h]).swap_dims(1, 2);
         let mut qkv = linear(&self.qkv, x).chunk(3, 2);
-        let v = split(qkv.pop().unwrap());
-        let k = split(qkv.pop().unwrap());
-        let q = split(qkv.pop().unwrap());
+        let v = self.split_heads(qkv.pop().unwrap());
+        let k = self.split_heads(qkv.pop().unwrap());
+        let q = self.split_heads(qkv.pop().unwrap());
         (q, k, v)
+    }
+
+    /// `[sequences, len, d_model]` as `[sequences, heads, len, head_dim]`.
+    fn split_heads(&self, t: Tensor<3>) -> Tensor<4> {
+        let [s, l, d] = t.dims();
+        let h = self.num_heads;
+        t.reshape([s, l, h, d / h]).swap_dims(1, 2)
     }
 
     /// Attention of `q` over `k`/`v`, output projection, residual with `residual`, norm and
