@@ -73,23 +73,11 @@ fn rows_per_task(d: usize) -> usize {
 
 impl FusedActivation for Flex {
     fn fused_silu(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        let x = f32_data(&x);
-        let xs: &[f32] = x.storage();
-        // SAFETY: the chunks below cover `y` and write each float.
-        let mut y = unsafe { uninit_f32(xs.len()) };
-        y.par_chunks_mut(CHUNK)
-            .zip(xs.par_chunks(CHUNK))
-            .for_each(|(y, x)| {
-                vectorised(
-                    #[inline(always)]
-                    || {
-                        for (y, &x) in y.iter_mut().zip(x) {
-                            *y = x * sigmoid(x);
-                        }
-                    },
-                )
-            });
-        like(y, &x)
+        map_elements(
+            &f32_data(&x),
+            #[inline(always)]
+            |x| x * sigmoid(x),
+        )
     }
 
     fn fused_silu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -197,23 +185,12 @@ impl FusedActivation for Flex {
     fn fused_unimix_log(p: FloatTensor<Self>, unimix: f32) -> FloatTensor<Self> {
         let p = f32_data(&p);
         let (keep, floor) = unimix_terms(&p, unimix);
-        let ps: &[f32] = p.storage();
-        // SAFETY: the chunks below cover `y` and write each float.
-        let mut y = unsafe { uninit_f32(ps.len()) };
-        y.par_chunks_mut(CHUNK)
-            .zip(ps.par_chunks(CHUNK))
-            .for_each(|(y, p)| {
-                vectorised(
-                    #[inline(always)]
-                    || {
-                        // `p keep + floor` >= floor > 0: inside `ln_positive`'s domain.
-                        for (y, &p) in y.iter_mut().zip(p) {
-                            *y = ln_positive(p * keep + floor);
-                        }
-                    },
-                )
-            });
-        like(y, &p)
+        // `p keep + floor` >= floor > 0: inside `ln_positive`'s domain.
+        map_elements(
+            &p,
+            #[inline(always)]
+            move |p| ln_positive(p * keep + floor),
+        )
     }
 
     fn fused_unimix_log_softmax_backward(
@@ -248,6 +225,31 @@ impl FusedActivation for Flex {
             });
         like(dx, &p)
     }
+}
+
+/// `f` of every element of `x`, in element chunks on the pool, each chunk's loop compiled for
+/// AVX2 where the CPU has it (pass an `#[inline(always)]` closure, so that it is inlined there:
+/// see [`vectorised`]). A closure that captures values takes them by value (`move`): captured by
+/// reference, the latents' mixing loop stopped vectorising and ran 7x slower (4 M floats, 2.3
+/// against 15.9 ms).
+#[inline(always)]
+fn map_elements(x: &FlexTensor, f: impl Fn(f32) -> f32 + Sync) -> FlexTensor {
+    let xs: &[f32] = x.storage();
+    // SAFETY: the chunks below cover `y` and write each float.
+    let mut y = unsafe { uninit_f32(xs.len()) };
+    y.par_chunks_mut(CHUNK)
+        .zip(xs.par_chunks(CHUNK))
+        .for_each(|(y, x)| {
+            vectorised(
+                #[inline(always)]
+                || {
+                    for (y, &x) in y.iter_mut().zip(x) {
+                        *y = f(x);
+                    }
+                },
+            )
+        });
+    like(y, x)
 }
 
 /// The mixture's `(1 - unimix, unimix / n)` for probabilities over a last axis of `n`.
