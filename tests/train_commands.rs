@@ -39,6 +39,19 @@ fn metrics(run: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// `octorm train --resume` of the run in `rd` on flex, to `total_steps` (`train.total_steps=N`).
+fn resume(rd: &str, total_steps: &str) -> Run {
+    octorm(&[
+        "train",
+        "--resume",
+        rd,
+        "--set",
+        total_steps,
+        "--device",
+        "flex",
+    ])
+}
+
 /// `octorm eval` of one episode on flex.
 fn eval_one(path: &Path) -> Run {
     octorm(&[
@@ -90,15 +103,7 @@ fn train_resume_eval() {
     assert_eq!(latest.trim(), "step-000000300");
 
     // Resume, extending the run: it continues from step 300, it does not start over.
-    let run = octorm(&[
-        "train",
-        "--resume",
-        rd,
-        "--set",
-        "train.total_steps=400",
-        "--device",
-        "flex",
-    ]);
+    let run = resume(rd, "train.total_steps=400");
     ok(&run);
     assert!(
         run.stdout.contains("finished after 400 env steps"),
@@ -197,6 +202,71 @@ fn untimed(run: &Path) -> Vec<serde_json::Value> {
             v
         })
         .collect()
+}
+
+/// Visual only trains STORM, the reference's visual-only model, and says so; a visual-only
+/// checkpoint from before `world_model.backbone` existed (its meta.json and config without the
+/// key) resumes and evaluates with the spatial-temporal model it holds.
+#[test]
+fn visual_only_is_storm_and_older_checkpoints_keep_their_backbone() {
+    use sha2::Digest;
+    let dir = tempfile::tempdir().unwrap();
+    let visual = ["--set", "world_model.modules=visual"];
+    let train = |name: &str, extra: &[&str]| {
+        let run_dir = dir.path().join(name);
+        let mut args = train_args(run_dir.to_str().unwrap(), "train.total_steps=150");
+        args.extend_from_slice(&visual);
+        args.extend_from_slice(extra);
+        let run = octorm(&args);
+        ok(&run);
+        (run_dir, run)
+    };
+    let (storm, run) = train("storm", &[]);
+    assert!(
+        run.stdout.contains("visual-only (STORM) world model"),
+        "{}",
+        run.stdout
+    );
+    let config = std::fs::read_to_string(storm.join("config.toml")).unwrap();
+    assert!(config.contains("backbone = \"storm\""), "{config}");
+    let log = std::fs::read_to_string(storm.join("train.log")).unwrap();
+    assert!(log.contains("world model Visual, Storm backbone"), "{log}");
+
+    // An older checkpoint: the spatial-temporal model, the key taken out of meta.json (which
+    // is signed again, as octorm signs it) and out of the run's recorded config.
+    let (old, _) = train("old", &["--set", "world_model.backbone=spatial_temporal"]);
+    let ckpt = old.join("checkpoints/step-000000150");
+    let meta_path = ckpt.join("meta.json");
+    let meta = std::fs::read_to_string(&meta_path).unwrap();
+    let key = "\"backbone\": \"spatial_temporal\",";
+    assert_eq!(meta.matches(key).count(), 1, "{meta}");
+    let line = "backbone = \\\"spatial_temporal\\\"\\n";
+    assert_eq!(meta.matches(line).count(), 1, "{meta}");
+    let meta = meta.replace(key, "").replace(line, "");
+    let self_key = "\"self_sha256\": \"";
+    let at = meta.rfind(self_key).unwrap() + self_key.len();
+    let mut bytes = meta.into_bytes();
+    bytes[at..at + 64].fill(b'0');
+    let sum = format!("{:x}", sha2::Sha256::digest(&bytes));
+    bytes[at..at + 64].copy_from_slice(sum.as_bytes());
+    std::fs::write(&meta_path, &bytes).unwrap();
+
+    ok(&eval_one(&ckpt));
+    let rd = old.to_str().unwrap();
+    let run = resume(rd, "train.total_steps=200");
+    ok(&run);
+    assert!(
+        run.stdout
+            .contains("visual-only spatial-temporal world model"),
+        "{}",
+        run.stdout
+    );
+    let log = std::fs::read_to_string(old.join("train.log")).unwrap();
+    assert!(
+        log.lines()
+            .any(|l| l.contains("resume ") && l.contains("Visual, SpatialTemporal backbone")),
+        "{log}"
+    );
 }
 
 /// Trains `config` for `total` steps in one go and, in another run directory, for `total / 2`
@@ -666,15 +736,7 @@ fn a_flipped_byte_anywhere_in_a_checkpoint_names_the_file() {
             bad[at] ^ 0x10
         };
         std::fs::write(&p, &bad).unwrap();
-        let run = octorm(&[
-            "train",
-            "--resume",
-            rd,
-            "--set",
-            "train.total_steps=200",
-            "--device",
-            "flex",
-        ]);
+        let run = resume(rd, "train.total_steps=200");
         assert_eq!(run.code, 1, "{name}: {}", run.stderr);
         assert!(
             run.stderr.contains(name.as_str()) && run.stderr.contains("damaged"),
@@ -685,15 +747,7 @@ fn a_flipped_byte_anywhere_in_a_checkpoint_names_the_file() {
         std::fs::write(&p, &good).unwrap();
     }
     // Restored, it resumes.
-    ok(&octorm(&[
-        "train",
-        "--resume",
-        rd,
-        "--set",
-        "train.total_steps=200",
-        "--device",
-        "flex",
-    ]));
+    ok(&resume(rd, "train.total_steps=200"));
 }
 
 /// Killed with SIGKILL at 10 random moments and resumed each time, a tiny run finishes; after

@@ -56,9 +56,11 @@ Where octorm's bench cases differ from the reference's configs (the script uses 
   trajectories, actor-critic updates on 128-wide slices).
 - K = 2 is fixed here; the reference takes K from its per-game table (configs/atari_object_info.py).
 - cpu-visual runs the reference's `agents/visual` (its STORM): a plain temporal transformer of 2
-  blocks (no spatial blocks), ReLU stem, MLP reward/termination heads and a concatenating KV cache,
-  which is not the spatial-temporal model with one visual token that octorm runs for
-  `modules = "visual"`.
+  blocks (no spatial blocks), ReLU stem, MLP reward/termination heads and a concatenating KV cache.
+  octorm's `modules = "visual"` builds the same model (`world_model.backbone = "storm"`, the
+  default for visual only); before that key, octorm ran the spatial-temporal model with one
+  visual token there (`"spatial_temporal"`), two more attention blocks per layer and
+  query-token heads, which its older figures for this case measured.
 
 Needs torch, numpy, einops and colorama (the reference's imports; tqdm optional):
     python -m venv /tmp/refenv && /tmp/refenv/bin/pip install torch numpy einops colorama

@@ -31,6 +31,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
             let name = resume
                 .file_name()
                 .map_or("run".into(), |n| n.to_string_lossy().into_owned());
+            let mut extended = extended;
+            // A run from before the key trains on with the backbone its checkpoint holds.
+            extended
+                .world_model
+                .backbone
+                .get_or_insert(meta.world_model.backbone);
             (extended, resolved_toml(&original), name)
         }
         (None, Some(path)) => {
@@ -38,8 +44,15 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
             let name = Path::new(path)
                 .file_stem()
                 .map_or("run".into(), |s| s.to_string_lossy().into_owned());
-            let record = resolved_toml(&loaded.config);
-            (loaded.config, record, name)
+            let mut config = loaded.config;
+            // Written out, so the run's config.toml says which model it trains.
+            let modules = config.world_model.modules;
+            config
+                .world_model
+                .backbone
+                .get_or_insert(config::Backbone::reference_for(modules));
+            let record = resolved_toml(&config);
+            (config, record, name)
         }
         (None, None) => unreachable!("clap requires --config without --resume"),
     };
@@ -76,10 +89,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         opts.device_name,
         config.train.total_steps,
         config.train.train_ratio,
-        match config.world_model.modules {
-            config::Modules::Both => "objects + visual",
-            config::Modules::Objects => "objects-only",
-            config::Modules::Visual => "visual-only",
+        match (config.world_model.modules, config.world_model.backbone) {
+            (config::Modules::Both, _) => "objects + visual",
+            (config::Modules::Objects, _) => "objects-only",
+            (config::Modules::Visual, Some(config::Backbone::SpatialTemporal)) =>
+                "visual-only spatial-temporal",
+            (config::Modules::Visual, _) => "visual-only (STORM)",
         }
     );
     let summary = train::train(&config, &record, &opts)?;

@@ -244,6 +244,8 @@ pub enum OnnxProvider {
     Cuda,
 }
 
+/// The sequence model and step heads (`"storm"`, `"spatial_temporal"`); the model's own type.
+pub use crate::model::Backbone;
 /// Which input modules the world model uses (`"both"`, `"objects"`, `"visual"`); the model's
 /// own type, so the setting means exactly what the model does with it.
 pub use crate::model::ModuleSelection as Modules;
@@ -261,6 +263,11 @@ pub use crate::replay::RecencyMixture;
 #[serde(default, deny_unknown_fields)]
 pub struct WorldModelSection {
     pub modules: Modules,
+    /// `"storm"` (visual only: temporal blocks, a ReLU stem, MLP reward and termination
+    /// decoders, as the reference's visual-only agent) or `"spatial_temporal"` (OC-STORM's
+    /// spatial and temporal blocks and query-token heads). Unset: the reference's for
+    /// `modules`, STORM for `"visual"`, else spatial-temporal.
+    pub backbone: Option<Backbone>,
     pub object_categoricals: usize,
     pub object_classes: usize,
     /// Width of the object encoder/decoder MLPs (encoder obj_dim -> hidden -> hidden -> embed,
@@ -306,6 +313,7 @@ impl Default for WorldModelSection {
     fn default() -> Self {
         Self {
             modules: Modules::Both,
+            backbone: None,
             object_categoricals: 16,
             object_classes: 16,
             object_hidden: 1024,

@@ -192,6 +192,15 @@ pub fn validate(c: &Config) -> Vec<(String, String)> {
             },
         );
     }
+    if wm.backbone == Some(Backbone::Storm) {
+        v.check(wm.modules == Modules::Visual, "world_model.backbone", || {
+            format!(
+                "is \"storm\", which reads one visual token per step, but world_model.modules = \"{}\"; \
+                 set world_model.modules = \"visual\", or backbone = \"spatial_temporal\" (or leave it unset)",
+                modules_name(wm.modules)
+            )
+        });
+    }
     if matches!(o.extractor, ExtractorKind::Cutie | ExtractorKind::Sam2) {
         v.check(o.model_dir.is_some(), "objects.model_dir", || {
             "is not set, but objects.extractor names an ONNX model; set it to the export folder \
@@ -439,6 +448,17 @@ mod tests {
         c.objects.names = vec!["a".into()];
         c.objects.extractor = ExtractorKind::None;
         assert_eq!(keys(&c), ["objects.extractor"]);
+    }
+
+    #[test]
+    fn storm_reads_the_visual_token_only() {
+        let mut c = pong();
+        c.world_model.backbone = Some(Backbone::Storm);
+        assert_eq!(keys(&c), ["world_model.backbone"]);
+        c.world_model.modules = Modules::Visual;
+        assert!(keys(&c).is_empty());
+        c.world_model.backbone = Some(Backbone::SpatialTemporal);
+        assert!(keys(&c).is_empty());
     }
 
     #[test]

@@ -4,7 +4,10 @@
 use serde::{Deserialize, Serialize};
 
 use super::error::ModelError;
-use super::heads::{ObjectPriorHeadConfig, QueryHeadConfig, VisualPriorHeadConfig};
+use super::heads::{
+    MlpDecoderConfig, ObjectPriorHeadConfig, QueryHeadConfig, VisualPriorHeadConfig,
+};
+use super::layers::Activation;
 use super::losses::TwoHot;
 use super::object_vae::ObjectVaeConfig;
 use super::stems::TokenStemConfig;
@@ -17,7 +20,7 @@ use super::visual_vae::VisualVaeConfig;
 pub enum ModuleSelection {
     /// Object tokens only (the paper's "object only" ablation).
     Objects,
-    /// The visual token only: this is STORM.
+    /// The visual token only: STORM, with [`Backbone::Storm`].
     Visual,
     /// K object tokens plus the visual token: OC-STORM.
     Both,
@@ -32,6 +35,35 @@ impl ModuleSelection {
     /// Whether the 64x64 frame is encoded and predicted.
     pub fn has_visual(self) -> bool {
         matches!(self, Self::Visual | Self::Both)
+    }
+}
+
+/// The sequence model and the reward and termination heads.
+///
+/// The paper calls the visual-only model STORM, and the reference's visual-only agent
+/// (`configs/atari_visual.py` builds `agents/visual`) is STORM's own, not the spatial-temporal
+/// model with one token. Both are offered; [`Backbone::reference_for`] is each module
+/// selection's default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backbone {
+    /// OC-STORM's (the reference's `agents/vector_visual` and `agents/vector`): a spatial block
+    /// across the step's tokens before each temporal block, learned slot and step embeddings,
+    /// SiLU token stems, and reward and termination read by query-token attention heads.
+    SpatialTemporal,
+    /// STORM's (the reference's `agents/visual`), visual only: temporal blocks only, a step
+    /// embedding, a ReLU token stem, and reward and termination from MLP decoders
+    /// (`(Linear, LayerNorm, ReLU) x 2 -> Linear`) on the token's hidden state.
+    Storm,
+}
+
+impl Backbone {
+    /// The backbone the reference runs for `modules`: STORM for visual only, else OC-STORM's.
+    pub fn reference_for(modules: ModuleSelection) -> Self {
+        match modules {
+            ModuleSelection::Visual => Self::Storm,
+            ModuleSelection::Objects | ModuleSelection::Both => Self::SpatialTemporal,
+        }
     }
 }
 
@@ -73,6 +105,9 @@ impl Default for LossWeights {
 pub struct WorldModelConfig {
     /// Objects, visual, or both.
     pub modules: ModuleSelection,
+    /// The sequence model and step heads. A configuration saved before there was a choice
+    /// reads as [`Backbone::SpatialTemporal`], the model every such checkpoint holds.
+    pub backbone: Backbone,
     /// Number of object slots K (ignored when objects are off).
     pub num_objects: usize,
     /// Size of one object feature (2048 for Cutie, 256 for SAM2).
@@ -148,6 +183,7 @@ impl Default for WorldModelConfig {
     fn default() -> Self {
         Self {
             modules: ModuleSelection::Both,
+            backbone: Backbone::SpatialTemporal,
             num_objects: 2,
             obj_dim: 2048,
             num_actions: 18,
@@ -184,7 +220,8 @@ impl Default for WorldModelConfig {
 }
 
 impl WorldModelConfig {
-    /// The paper's model for the given modules, object count, feature size and action count.
+    /// The paper's model for the given modules, object count, feature size and action count,
+    /// with the reference's backbone for the modules.
     pub fn paper(
         modules: ModuleSelection,
         num_objects: usize,
@@ -193,6 +230,7 @@ impl WorldModelConfig {
     ) -> Self {
         Self {
             modules,
+            backbone: Backbone::reference_for(modules),
             num_objects,
             obj_dim,
             num_actions,
@@ -247,6 +285,12 @@ impl WorldModelConfig {
         }
         if self.num_actions == 0 {
             return bad("num_actions must be positive".into());
+        }
+        if self.backbone == Backbone::Storm && self.modules != ModuleSelection::Visual {
+            return bad(
+                "the storm backbone reads one visual token; objects need the spatial_temporal one"
+                    .into(),
+            );
         }
         if self.d_model == 0 || self.num_heads == 0 || !self.d_model.is_multiple_of(self.num_heads)
         {
@@ -311,11 +355,20 @@ impl WorldModelConfig {
         }
     }
 
+    /// The activation of the token stems: ReLU in STORM's, SiLU in OC-STORM's.
+    fn stem_activation(&self) -> Activation {
+        match self.backbone {
+            Backbone::SpatialTemporal => Activation::Silu,
+            Backbone::Storm => Activation::Relu,
+        }
+    }
+
     /// The object token stem (latent sample plus one-hot action -> D).
     pub fn object_stem(&self) -> TokenStemConfig {
         TokenStemConfig {
             d_input: self.obj_latent_dim() + self.num_actions,
             d_model: self.d_model,
+            activation: self.stem_activation(),
         }
     }
 
@@ -324,6 +377,7 @@ impl WorldModelConfig {
         TokenStemConfig {
             d_input: self.vis_latent_dim() + self.num_actions,
             d_model: self.d_model,
+            activation: self.stem_activation(),
         }
     }
 
@@ -337,6 +391,7 @@ impl WorldModelConfig {
             dropout: self.dropout,
             max_seq_len: self.max_seq_len,
             num_slots: self.tokens_per_step(),
+            spatial: self.backbone == Backbone::SpatialTemporal,
         }
     }
 
@@ -369,6 +424,14 @@ impl WorldModelConfig {
             num_heads: self.num_heads,
             ffn_hidden: self.ffn_hidden,
             dropout: self.dropout,
+            d_output,
+        }
+    }
+
+    /// STORM's MLP decoder of the step's one token with `d_output` outputs.
+    pub fn mlp_decoder(&self, d_output: usize) -> MlpDecoderConfig {
+        MlpDecoderConfig {
+            d_model: self.d_model,
             d_output,
         }
     }
@@ -407,6 +470,8 @@ mod tests {
         assert_eq!(cfg.num_actions, 6);
         assert_eq!(cfg.d_model, 256);
         assert_eq!(cfg.loss_weights.dynamics, 0.5);
+        // Saved before the backbone was a choice: the model such a file was written with.
+        assert_eq!(cfg.backbone, Backbone::SpatialTemporal);
         let round: WorldModelConfig =
             serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
         assert_eq!(round, cfg);
@@ -430,5 +495,14 @@ mod tests {
             ..WorldModelConfig::default()
         };
         assert!(cfg.validate().is_err());
+        let storm = WorldModelConfig::paper(ModuleSelection::Visual, 2, 2048, 6);
+        assert_eq!(storm.backbone, Backbone::Storm);
+        storm.validate().unwrap();
+        let cfg = WorldModelConfig {
+            modules: ModuleSelection::Both,
+            ..storm
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("storm backbone"), "{e}");
     }
 }

@@ -1,12 +1,13 @@
-//! Heads on the transformer's hidden states: dynamics priors and the query-token heads that read
-//! reward and termination from the tokens of one step.
+//! Heads on the transformer's hidden states: dynamics priors, the query-token heads that read
+//! reward and termination from the tokens of one step (OC-STORM), and STORM's MLP decoders that
+//! read them from its one token.
 
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
 use super::latent::unimix_log_probs;
-use super::layers::FeedForward;
+use super::layers::{Activation, FeedForward, Mlp};
 use super::linear::linear;
 use super::transformer::{AttentionBlock, AttentionBlockConfig};
 
@@ -183,6 +184,43 @@ impl QueryHead {
     }
 }
 
+/// Sizes of an MLP decoder.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MlpDecoderConfig {
+    /// Hidden width D (also the MLP's width, as in the reference).
+    pub d_model: usize,
+    /// Outputs (255 reward bins, or 1 termination logit).
+    pub d_output: usize,
+}
+
+impl MlpDecoderConfig {
+    /// `(Linear(no bias) -> LayerNorm -> ReLU) x 2 -> Linear`.
+    pub fn init(&self, device: &Device) -> MlpDecoder {
+        let d = self.d_model;
+        MlpDecoder {
+            body: Mlp::with_activation(&[d, d, d], Activation::Relu, device),
+            out: LinearConfig::new(d, self.d_output).init(device),
+        }
+    }
+}
+
+/// STORM's reward and termination decoders (the reference's `agents/visual`): an MLP on the
+/// hidden state of the step's one token.
+#[derive(Module, Debug)]
+pub struct MlpDecoder {
+    body: Mlp,
+    out: Linear,
+}
+
+impl MlpDecoder {
+    /// # Shapes
+    /// - `hidden`: `[batch, time, d_model]`
+    /// - output: `[batch, time, d_output]`
+    pub fn forward(&self, hidden: Tensor<3>) -> Tensor<3> {
+        linear(&self.out, self.body.forward(hidden))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -215,5 +253,26 @@ mod tests {
             .max()
             .into_scalar::<f32>();
         assert!(diff < 1e-5, "max abs diff {diff}");
+    }
+
+    /// The decoder has the reference's parameters, and its body ends in a ReLU (SiLU would
+    /// leave negative values).
+    #[test]
+    fn the_mlp_decoder_has_storms_shape() {
+        let device = Device::flex();
+        device.seed(3);
+        let decoder = MlpDecoderConfig {
+            d_model: 16,
+            d_output: 5,
+        }
+        .init(&device);
+        // Two bias-free linears with their norms (gamma, beta), then the output linear.
+        assert_eq!(decoder.num_params(), 2 * (16 * 16 + 2 * 16) + 16 * 5 + 5);
+        let hidden = Tensor::<3>::random([2, 3, 16], Distribution::Normal(0.0, 1.0), &device);
+        let body = decoder.body.forward(hidden.clone());
+        assert!(body.clone().min().into_scalar::<f32>() >= 0.0);
+        let zeros = body.equal_elem(0.0).int().sum().into_scalar::<i64>();
+        assert!(zeros > 0, "no unit was cut at zero");
+        assert_eq!(decoder.forward(hidden).dims(), [2, 3, 5]);
     }
 }

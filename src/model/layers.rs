@@ -5,6 +5,8 @@ use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, Linea
 use burn::tensor::Device;
 use burn::tensor::Tensor;
 
+use burn::tensor::activation::relu;
+
 use super::activation::silu;
 use super::layer_norm::{layer_norm, layer_norm_silu};
 use super::linear::linear;
@@ -17,16 +19,44 @@ pub const BLOCK_NORM_EPS: f64 = 1e-6;
 /// layer norm is built from one of these two constants.
 pub const NORM_EPS: f64 = 1e-5;
 
-/// `Linear(no bias) -> LayerNorm -> SiLU`, the unit of every MLP in the model.
-#[derive(Module, Debug)]
-pub struct LinearNormSilu {
-    linear: Linear,
-    norm: LayerNorm,
+/// The activation after a layer norm: OC-STORM's modules use SiLU, STORM's stem and decoders
+/// (the reference's `agents/visual`) ReLU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Silu,
+    Relu,
 }
 
-impl LinearNormSilu {
+/// `activation(norm.forward(x))` for a `norm` built with `epsilon`; the SiLU is fused with the
+/// norm on flex.
+///
+/// # Shapes
+/// - `x`: `[..., d_model]`
+/// - output: the same
+pub fn layer_norm_act<const D: usize>(
+    norm: &LayerNorm,
+    epsilon: f64,
+    x: Tensor<D>,
+    activation: Activation,
+) -> Tensor<D> {
+    match activation {
+        Activation::Silu => layer_norm_silu(norm, epsilon, x),
+        Activation::Relu => relu(layer_norm(norm, epsilon, x)),
+    }
+}
+
+/// `Linear(no bias) -> LayerNorm -> activation`, the unit of every MLP in the model.
+#[derive(Module, Debug)]
+pub struct LinearNormAct {
+    linear: Linear,
+    norm: LayerNorm,
+    #[module(skip)]
+    activation: Activation,
+}
+
+impl LinearNormAct {
     /// A unit from `d_input` to `d_output` features.
-    pub fn new(d_input: usize, d_output: usize, device: &Device) -> Self {
+    pub fn new(d_input: usize, d_output: usize, activation: Activation, device: &Device) -> Self {
         Self {
             linear: LinearConfig::new(d_input, d_output)
                 .with_bias(false)
@@ -34,6 +64,7 @@ impl LinearNormSilu {
             norm: LayerNormConfig::new(d_output)
                 .with_epsilon(NORM_EPS)
                 .init(device),
+            activation,
         }
     }
 
@@ -41,19 +72,29 @@ impl LinearNormSilu {
     /// - `x`: `[..., d_input]`
     /// - output: `[..., d_output]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        layer_norm_silu(&self.norm, NORM_EPS, linear(&self.linear, x))
+        layer_norm_act(
+            &self.norm,
+            NORM_EPS,
+            linear(&self.linear, x),
+            self.activation,
+        )
     }
 }
 
-/// A stack of [`LinearNormSilu`] units through the given widths (`widths[0]` is the input).
+/// A stack of [`LinearNormAct`] units through the given widths (`widths[0]` is the input).
 #[derive(Module, Debug)]
 pub struct Mlp {
-    layers: Vec<LinearNormSilu>,
+    layers: Vec<LinearNormAct>,
 }
 
 impl Mlp {
-    /// `widths = [in, h1, ..., out]`; one unit per consecutive pair.
+    /// `widths = [in, h1, ..., out]`; one SiLU unit per consecutive pair.
     pub fn new(widths: &[usize], device: &Device) -> Self {
+        Self::with_activation(widths, Activation::Silu, device)
+    }
+
+    /// [`new`](Self::new) with another activation.
+    pub fn with_activation(widths: &[usize], activation: Activation, device: &Device) -> Self {
         assert!(
             widths.len() >= 2,
             "an MLP needs an input and an output width"
@@ -61,7 +102,7 @@ impl Mlp {
         Self {
             layers: widths
                 .windows(2)
-                .map(|w| LinearNormSilu::new(w[0], w[1], device))
+                .map(|w| LinearNormAct::new(w[0], w[1], activation, device))
                 .collect(),
         }
     }

@@ -3,7 +3,8 @@
 //! world-model update.
 //!
 //! One code path serves the three module configurations of the paper (objects only, visual only
-//! = STORM, both = OC-STORM); see [`ModuleSelection`].
+//! = STORM, both = OC-STORM); see [`ModuleSelection`]. Visual only runs STORM's own backbone by
+//! default, as the reference does, or OC-STORM's with one token; see [`Backbone`].
 //!
 //! # Use
 //!
@@ -47,7 +48,7 @@ pub mod transformer;
 pub mod visual_vae;
 pub mod world_model;
 
-pub use config::{LossWeights, ModuleSelection, WorldModelConfig};
+pub use config::{Backbone, LossWeights, ModuleSelection, WorldModelConfig};
 pub use error::ModelError;
 pub use optim::{
     RewardProbe, WorldModelOptimizer, WorldModelStats, clip_grad_norm, global_grad_norm,

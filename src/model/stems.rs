@@ -4,8 +4,8 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
-use super::layer_norm::{layer_norm, layer_norm_silu};
-use super::layers::NORM_EPS;
+use super::layer_norm::layer_norm;
+use super::layers::{Activation, NORM_EPS, layer_norm_act};
 use super::linear::linear;
 
 /// Sizes of one token stem.
@@ -15,10 +15,12 @@ pub struct TokenStemConfig {
     pub d_input: usize,
     /// Token width D.
     pub d_model: usize,
+    /// After the first norm: SiLU in OC-STORM's stems, ReLU in STORM's.
+    pub activation: Activation,
 }
 
 impl TokenStemConfig {
-    /// `Linear(no bias) -> LayerNorm -> SiLU -> Linear(no bias) -> LayerNorm`.
+    /// `Linear(no bias) -> LayerNorm -> activation -> Linear(no bias) -> LayerNorm`.
     pub fn init(&self, device: &Device) -> TokenStem {
         TokenStem {
             linear1: LinearConfig::new(self.d_input, self.d_model)
@@ -34,6 +36,7 @@ impl TokenStemConfig {
                 .with_epsilon(NORM_EPS)
                 .init(device),
             d_input: self.d_input,
+            activation: self.activation,
         }
     }
 }
@@ -46,6 +49,8 @@ pub struct TokenStem {
     linear2: Linear,
     norm2: LayerNorm,
     d_input: usize,
+    #[module(skip)]
+    activation: Activation,
 }
 
 impl TokenStem {
@@ -59,10 +64,11 @@ impl TokenStem {
             "stem input has {d} features, expected {}",
             self.d_input
         );
-        let x = layer_norm_silu(
+        let x = layer_norm_act(
             &self.norm1,
             NORM_EPS,
             linear(&self.linear1, latent_and_action),
+            self.activation,
         );
         layer_norm(&self.norm2, NORM_EPS, linear(&self.linear2, x))
     }

@@ -1,7 +1,9 @@
 //! The spatial-temporal transformer and its key/value cache.
 //!
 //! Each layer runs a spatial block (attention across the tokens of one step) and then a temporal
-//! block (causal attention along each token slot's own stream of steps). Blocks are post-norm, as
+//! block (causal attention along each token slot's own stream of steps). Without spatial blocks
+//! (STORM's backbone, [`SpatialTemporalTransformerConfig::spatial`]) it is a plain causal
+//! transformer over each slot's stream. Blocks are post-norm, as
 //! in the STORM reference, so a step's output depends only on the inputs of that step and earlier
 //! ones. That is what makes the cache exact: the temporal blocks keep the projected keys and
 //! values of every step seen so far, and a new step projects only its own tokens and attends over
@@ -290,7 +292,7 @@ pub fn causal_mask_bias(len: usize, offset: usize, device: &Device) -> Tensor<2>
 pub struct SpatialTemporalTransformerConfig {
     /// Token width D.
     pub d_model: usize,
-    /// Number of [spatial, temporal] layer pairs.
+    /// Number of [spatial, temporal] layer pairs (of temporal blocks, without spatial ones).
     pub num_layers: usize,
     /// Attention heads.
     pub num_heads: usize,
@@ -302,6 +304,10 @@ pub struct SpatialTemporalTransformerConfig {
     pub max_seq_len: usize,
     /// Tokens per step (K objects and/or one visual token).
     pub num_slots: usize,
+    /// Whether each layer starts with a spatial block, and the tokens get a learned slot
+    /// embedding (OC-STORM). Without them the slots' streams never meet: STORM's backbone, a
+    /// 1-D (step) position embedding and temporal blocks only.
+    pub spatial: bool,
 }
 
 impl SpatialTemporalTransformerConfig {
@@ -319,14 +325,16 @@ impl SpatialTemporalTransformerConfig {
             std: 1.0,
         };
         SpatialTemporalTransformer {
-            spatial_embedding: embedding.init([self.num_slots, self.d_model], device),
+            spatial_embedding: self
+                .spatial
+                .then(|| embedding.init([self.num_slots, self.d_model], device)),
             temporal_embedding: embedding.init([self.max_seq_len, self.d_model], device),
             input_norm: LayerNormConfig::new(self.d_model)
                 .with_epsilon(BLOCK_NORM_EPS)
                 .init(device),
             layers: (0..self.num_layers)
                 .map(|_| SpatialTemporalLayer {
-                    spatial: block.init(device),
+                    spatial: self.spatial.then(|| block.init(device)),
                     temporal: block.init(device),
                 })
                 .collect(),
@@ -337,17 +345,17 @@ impl SpatialTemporalTransformerConfig {
     }
 }
 
-/// One spatial block and one temporal block.
+/// One spatial block (if the transformer has them) and one temporal block.
 #[derive(Module, Debug)]
 pub struct SpatialTemporalLayer {
-    spatial: AttentionBlock,
+    spatial: Option<AttentionBlock>,
     temporal: AttentionBlock,
 }
 
 /// Learned slot and step embeddings, an input LayerNorm and the layer stack.
 #[derive(Module, Debug)]
 pub struct SpatialTemporalTransformer {
-    spatial_embedding: Param<Tensor<2>>,
+    spatial_embedding: Option<Param<Tensor<2>>>,
     temporal_embedding: Param<Tensor<2>>,
     input_norm: LayerNorm,
     layers: Vec<SpatialTemporalLayer>,
@@ -563,25 +571,25 @@ impl SpatialTemporalTransformer {
             self.max_seq_len
         );
         let device = tokens.device();
-        let spatial = self.spatial_embedding.val().reshape([1, 1, n, d]);
         let temporal = self
             .temporal_embedding
             .val()
             .slice(offset..offset + t)
             .reshape([1, t, 1, d]);
-        let mut x = layer_norm(
-            &self.input_norm,
-            BLOCK_NORM_EPS,
-            tokens + spatial + temporal,
-        );
+        let embedded = match &self.spatial_embedding {
+            Some(spatial) => tokens + spatial.val().reshape([1, 1, n, d]) + temporal,
+            None => tokens + temporal,
+        };
+        let mut x = layer_norm(&self.input_norm, BLOCK_NORM_EPS, embedded);
 
         // A single new step may see every cached step: no mask needed.
         let mask = (t > 1).then(|| causal_mask_bias(t, offset, &device));
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer
-                .spatial
-                .forward(x.reshape([b * t, n, d]), None)
-                .reshape([b, t, n, d]);
+            if let Some(spatial) = &layer.spatial {
+                x = spatial
+                    .forward(x.reshape([b * t, n, d]), None)
+                    .reshape([b, t, n, d]);
+            }
             let streams = x.swap_dims(1, 2).reshape([b * n, t, d]);
             let y = if t == 1 && !device.is_autodiff() {
                 layer.temporal.forward_decode(streams, |k, v| {
@@ -615,6 +623,7 @@ mod tests {
             dropout: 0.1,
             max_seq_len: 12,
             num_slots: 3,
+            spatial: true,
         }
     }
 
@@ -789,6 +798,57 @@ mod tests {
         assert!(early < 1e-5, "causality broken: {early}");
         let late = max_abs_diff(full.slice([0..2, 5..7]), other.slice([0..2, 5..7]));
         assert!(late > 1e-3, "step 5 did not change the output");
+    }
+
+    /// STORM's backbone: no spatial blocks or slot embedding, so the slots' streams never meet,
+    /// and the cache still matches the full pass.
+    #[test]
+    fn without_spatial_blocks_the_streams_stay_apart_and_the_cache_is_exact() {
+        let device = Device::flex();
+        device.seed(11);
+        let with = config().init(&device);
+        let model = SpatialTemporalTransformerConfig {
+            spatial: false,
+            ..config()
+        }
+        .init(&device);
+        let block = small_block(&device).num_params();
+        assert_eq!(
+            with.num_params() - model.num_params(),
+            model.num_layers() * block + 3 * 16,
+            "the spatial blocks and the slot embedding should be gone"
+        );
+
+        let tokens = Tensor::<4>::random([2, 6, 3, 16], Distribution::Normal(0.0, 1.0), &device);
+        let full = model.forward(tokens.clone());
+        let mut cache = KvCache::with_capacity(model.num_layers(), 6);
+        let incremental = decode(&model, &tokens, 2, &mut cache);
+        let diff = max_abs_diff(full.clone(), incremental);
+        assert!(diff < 1e-4, "max abs diff {diff}");
+
+        // Slot 2 changed at every step: slots 0 and 1 read nothing of it.
+        let changed = tokens.clone().slice_assign(
+            [0..2, 0..6, 2..3],
+            Tensor::random([2, 6, 1, 16], Distribution::Normal(0.0, 1.0), &device),
+        );
+        let other = model.forward(changed.clone());
+        let kept = max_abs_diff(
+            full.clone().slice([0..2, 0..6, 0..2]),
+            other.clone().slice([0..2, 0..6, 0..2]),
+        );
+        assert!(kept < 1e-6, "a stream read another slot: {kept}");
+        let moved = max_abs_diff(
+            full.slice([0..2, 0..6, 2..3]),
+            other.slice([0..2, 0..6, 2..3]),
+        );
+        assert!(moved > 1e-3, "the changed slot did not change");
+        // With spatial blocks the same change reaches the other slots.
+        let a = with.forward(tokens).slice([0..2, 0..6, 0..2]);
+        let b = with.forward(changed).slice([0..2, 0..6, 0..2]);
+        assert!(
+            max_abs_diff(a, b) > 1e-3,
+            "the spatial blocks mixed nothing"
+        );
     }
 
     /// `tokens` through `model` as decoding runs: the first `first` steps in one pass, then one

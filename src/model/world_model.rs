@@ -6,9 +6,9 @@ use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use super::config::WorldModelConfig;
+use super::config::{Backbone, WorldModelConfig};
 use super::error::ModelError;
-use super::heads::{ObjectPriorHead, QueryHead, VisualPriorHead};
+use super::heads::{MlpDecoder, ObjectPriorHead, QueryHead, VisualPriorHead};
 use super::latent::{object_kl_loss, straight_through_sample, visual_kl_loss};
 use super::losses::binary_cross_entropy_with_logits;
 use super::object_vae::ObjectVae;
@@ -243,7 +243,8 @@ pub struct ImaginedStep {
     pub termination_prob: Tensor<1>,
 }
 
-/// The OC-STORM world model (or STORM, or objects only; see [`WorldModelConfig::modules`]).
+/// The OC-STORM world model (or STORM, or objects only; see [`WorldModelConfig::modules`] and
+/// [`WorldModelConfig::backbone`]).
 #[derive(Module, Debug)]
 pub struct WorldModel {
     object_vae: Option<ObjectVae>,
@@ -253,8 +254,13 @@ pub struct WorldModel {
     transformer: SpatialTemporalTransformer,
     object_prior: Option<ObjectPriorHead>,
     visual_prior: Option<VisualPriorHead>,
-    reward_head: QueryHead,
-    termination_head: QueryHead,
+    // The spatial-temporal backbone's query-token heads, or STORM's decoders: one pair is
+    // present. Separate fields rather than an enum keep the weights' names of checkpoints
+    // written before STORM's backbone existed (`reward_head.*`).
+    reward_head: Option<QueryHead>,
+    termination_head: Option<QueryHead>,
+    reward_decoder: Option<MlpDecoder>,
+    termination_decoder: Option<MlpDecoder>,
     #[module(skip)]
     config: WorldModelConfig,
 }
@@ -263,6 +269,28 @@ pub struct WorldModel {
 fn key_powers(keys: usize, device: &Device) -> Tensor<2, Int> {
     let powers: Vec<i64> = (0..keys).map(|i| 1i64 << i).collect();
     Tensor::from_data(TensorData::new(powers, [1, keys]), device)
+}
+
+/// A reward or termination head over the hidden states of each step: the query-token head over
+/// all of a step's tokens, or STORM's decoder of its one token.
+///
+/// # Shapes
+/// - `hidden`: `[batch, time, slots, d_model]` (one slot with a decoder)
+/// - output: `[batch, time, d_output]`
+fn step_head(
+    query: &Option<QueryHead>,
+    decoder: &Option<MlpDecoder>,
+    hidden: Tensor<4>,
+) -> Tensor<3> {
+    match (query, decoder) {
+        (Some(head), _) => head.forward(hidden),
+        (None, Some(decoder)) => {
+            let [b, t, n, d] = hidden.dims();
+            assert_eq!(n, 1, "STORM's decoders read one token per step, not {n}");
+            decoder.forward(hidden.reshape([b, t, d]))
+        }
+        (None, None) => unreachable!("the model is built with one kind of step head"),
+    }
 }
 
 impl WorldModelConfig {
@@ -276,6 +304,7 @@ impl WorldModelConfig {
         }
         let objects = self.modules.has_objects();
         let visual = self.modules.has_visual();
+        let query = self.backbone == Backbone::SpatialTemporal;
         let model = WorldModel {
             object_vae: objects.then(|| self.object_vae().init(device)),
             visual_vae: visual.then(|| self.visual_vae().init(device)),
@@ -284,8 +313,10 @@ impl WorldModelConfig {
             transformer: self.transformer().init(device),
             object_prior: objects.then(|| self.object_prior().init(device)),
             visual_prior: visual.then(|| self.visual_prior().init(device)),
-            reward_head: self.query_head(self.reward_bins).init(device),
-            termination_head: self.query_head(1).init(device),
+            reward_head: query.then(|| self.query_head(self.reward_bins).init(device)),
+            termination_head: query.then(|| self.query_head(1).init(device)),
+            reward_decoder: (!query).then(|| self.mlp_decoder(self.reward_bins).init(device)),
+            termination_decoder: (!query).then(|| self.mlp_decoder(1).init(device)),
             config: self.clone(),
         };
         // Ids that a rebuilt model shares, so a checkpoint's optimiser state finds its params.
@@ -555,7 +586,7 @@ impl WorldModel {
     /// - `hidden`: `[batch, time, slots, d_model]`
     /// - output: `[batch, time, reward_bins]`
     pub fn reward_logits(&self, hidden: Tensor<4>) -> Tensor<3> {
-        self.reward_head.forward(hidden)
+        step_head(&self.reward_head, &self.reward_decoder, hidden)
     }
 
     /// Termination logit of each step.
@@ -565,7 +596,7 @@ impl WorldModel {
     /// - output: `[batch, time]`
     pub fn termination_logits(&self, hidden: Tensor<4>) -> Tensor<2> {
         let [b, t, _, _] = hidden.dims();
-        self.termination_head.forward(hidden).reshape([b, t])
+        step_head(&self.termination_head, &self.termination_decoder, hidden).reshape([b, t])
     }
 
     /// Actor-critic features: object latents, object hidden states, visual latent, visual hidden
@@ -828,10 +859,12 @@ pub(crate) mod tests {
     use burn::optim::GradientsParams;
     use burn::tensor::{Distribution, TensorData};
 
-    /// A model small enough for unit tests, with every part of the paper's structure.
+    /// A model small enough for unit tests, with every part of the paper's structure and the
+    /// reference's backbone for `modules`.
     pub(crate) fn tiny_config(modules: ModuleSelection) -> WorldModelConfig {
         WorldModelConfig {
             modules,
+            backbone: Backbone::reference_for(modules),
             num_objects: 2,
             obj_dim: 6,
             num_actions: 3,
@@ -1010,10 +1043,18 @@ pub(crate) mod tests {
 
     #[test]
     fn imagination_through_the_cache_matches_a_full_causal_pass() {
+        imagination_matches_a_full_pass(tiny_config(ModuleSelection::Both));
+    }
+
+    #[test]
+    fn storms_imagination_through_the_cache_matches_a_full_causal_pass() {
+        imagination_matches_a_full_pass(tiny_config(ModuleSelection::Visual));
+    }
+
+    fn imagination_matches_a_full_pass(cfg: WorldModelConfig) {
         // Inference device: no dropout, and sampling draws from the device's generator.
         let device = Device::flex();
         device.seed(11);
-        let cfg = tiny_config(ModuleSelection::Both);
         let model = cfg.init(&device);
         let (b, context, horizon) = (3, 3, 4);
         let batch = random_batch(&cfg, b, context, &device);
@@ -1034,6 +1075,7 @@ pub(crate) mod tests {
         let mut hidden = Vec::new();
         let mut priors_obj = Vec::new();
         let mut priors_vis = Vec::new();
+        let mut rewards = Vec::new();
         for i in 0..horizon {
             let a: Vec<i64> = (0..b).map(|j| ((i + j) % cfg.num_actions) as i64).collect();
             let a = Tensor::<1, Int>::from_data(TensorData::new(a, [b]), &device);
@@ -1041,8 +1083,9 @@ pub(crate) mod tests {
             actions.push(a.clone().reshape([b, 1]));
             let step = model.imagine_step(&mut state, a);
             let p = model.priors(step.hidden.clone());
-            priors_obj.push(p.objects.unwrap());
-            priors_vis.push(p.visual.unwrap());
+            priors_obj.extend(p.objects);
+            priors_vis.extend(p.visual);
+            rewards.push(step.reward);
             hidden.push(step.hidden);
         }
         assert_eq!(state.len(), context + horizon);
@@ -1055,13 +1098,28 @@ pub(crate) mod tests {
         let full_tail = full.slice([0..b, context..t, 0..n, 0..d]);
         let diff = max_abs_diff(full_tail.clone(), Tensor::cat(hidden, 1));
         assert!(diff < 1e-4, "hidden states differ by {diff}");
-        let priors = model.priors(full_tail);
-        let diff_obj = max_abs_diff(priors.objects.unwrap(), Tensor::cat(priors_obj, 1));
-        let diff_vis = max_abs_diff(priors.visual.unwrap(), Tensor::cat(priors_vis, 1));
+        let priors = model.priors(full_tail.clone());
+        let diff_obj = priors
+            .objects
+            .map_or(0.0, |p| max_abs_diff(p, Tensor::cat(priors_obj, 1)));
+        let diff_vis = priors
+            .visual
+            .map_or(0.0, |p| max_abs_diff(p, Tensor::cat(priors_vis, 1)));
         assert!(
             diff_obj < 1e-4 && diff_vis < 1e-4,
             "prior log-probs differ by {diff_obj} / {diff_vis}"
         );
+        let rewards_full = cfg
+            .two_hot()
+            .decode(
+                model
+                    .reward_logits(full_tail)
+                    .reshape([b * horizon, cfg.reward_bins]),
+            )
+            .reshape([b, horizon]);
+        let rewards_steps = Tensor::stack::<2>(rewards, 1);
+        let diff = max_abs_diff(rewards_full, rewards_steps);
+        assert!(diff < 1e-3, "imagined rewards differ by {diff}");
     }
 
     /// Collects the parameters that got no gradient or an all-zero one.
@@ -1098,13 +1156,80 @@ pub(crate) mod tests {
 
     #[test]
     fn every_parameter_gets_a_gradient_from_the_total_loss() {
+        every_parameter_gets_a_gradient(tiny_config(ModuleSelection::Both), 50);
+    }
+
+    #[test]
+    fn every_parameter_of_storm_gets_a_gradient() {
+        every_parameter_gets_a_gradient(tiny_config(ModuleSelection::Visual), 30);
+    }
+
+    /// The paths of every float parameter of a module.
+    struct ParamPaths {
+        path: Vec<String>,
+        all: Vec<String>,
+    }
+
+    impl ModuleVisitor for ParamPaths {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, _param: &Param<Tensor<D>>) {
+            self.all.push(self.path.join("."));
+        }
+    }
+
+    fn param_paths(model: &WorldModel) -> Vec<String> {
+        let mut paths = ParamPaths {
+            path: Vec::new(),
+            all: Vec::new(),
+        };
+        model.visit(&mut paths);
+        paths.all
+    }
+
+    /// Visual only builds STORM by default (no spatial blocks, decoders for reward and
+    /// termination, the reference's `agents/visual`), and the one-token spatial-temporal model
+    /// on request, with the weights' names of the checkpoints written before the choice.
+    #[test]
+    fn visual_only_builds_storm_or_the_spatial_temporal_model() {
+        let device = Device::flex();
+        let storm = param_paths(&tiny_config(ModuleSelection::Visual).init(&device));
+        let has = |paths: &[String], part: &str| paths.iter().any(|p| p.contains(part));
+        for absent in ["spatial", "reward_head", "termination_head"] {
+            assert!(!has(&storm, absent), "STORM has {absent}");
+        }
+        assert!(has(&storm, "reward_decoder.body.layers.1.norm"));
+        assert!(has(&storm, "termination_decoder.out"));
+        assert!(has(&storm, "transformer.layers.1.temporal"));
+
+        let cfg = WorldModelConfig {
+            backbone: Backbone::SpatialTemporal,
+            ..tiny_config(ModuleSelection::Visual)
+        };
+        let one_token = param_paths(&cfg.init(&device));
+        for present in [
+            "transformer.spatial_embedding",
+            "transformer.layers.0.spatial.qkv",
+            "reward_head.query",
+            "termination_head.block",
+        ] {
+            assert!(has(&one_token, present), "no {present}");
+        }
+        assert!(!has(&one_token, "reward_decoder") && !has(&one_token, "termination_decoder"));
+    }
+
+    fn every_parameter_gets_a_gradient(cfg: WorldModelConfig, at_least: usize) {
         let device = Device::flex().autodiff();
         device.seed(5);
         // Without free bits the KL terms always reach the prior heads; with them a KL below the
         // floor (likely at initialisation) carries no gradient by design.
         let cfg = WorldModelConfig {
             free_bits: 0.0,
-            ..tiny_config(ModuleSelection::Both)
+            ..cfg
         };
         let model = cfg.init(&device);
         // max_seq_len = time, so every temporal embedding row is used.
@@ -1119,7 +1244,7 @@ pub(crate) mod tests {
         };
         model.visit(&mut check);
         assert!(
-            check.checked > 50,
+            check.checked > at_least,
             "only {} parameters visited",
             check.checked
         );

@@ -4,7 +4,7 @@ use crate::agent::AgentConfig;
 use crate::agent::policy::PolicyKind;
 use crate::config::Config;
 use crate::env::ActionSpace;
-use crate::model::{LossWeights, WorldModelConfig};
+use crate::model::{Backbone, LossWeights, WorldModelConfig};
 use crate::replay::ReplayConfig;
 
 /// The world model a config describes, for an environment with action space `space` and an
@@ -13,6 +13,9 @@ pub fn world_model_config(c: &Config, space: ActionSpace, obj_dim: usize) -> Wor
     let wm = &c.world_model;
     WorldModelConfig {
         modules: wm.modules,
+        backbone: wm
+            .backbone
+            .unwrap_or_else(|| Backbone::reference_for(wm.modules)),
         num_objects: c.objects.names.len().max(1),
         obj_dim: obj_dim.max(1),
         num_actions: space.size(),

@@ -145,8 +145,11 @@ impl<'a> Trainer<'a> {
         } else {
             RunDir::create(&restored.run_path, resolved_toml)?
         };
+        // A resumed run keeps the model its checkpoint holds (a visual-only checkpoint from
+        // before `world_model.backbone` is spatial-temporal, whatever the config now resolves).
+        let wm_cfg = restored.wm.config().clone();
         rd.log(&format!(
-            "{} {}: env {}; objects: {}; world model {:?} (feature dim {}); device {}",
+            "{} {}: env {}; objects: {}; world model {:?}, {:?} backbone (feature dim {}); device {}",
             if opts.resume.is_some() {
                 "resume"
             } else {
@@ -156,6 +159,7 @@ impl<'a> Trainer<'a> {
             env.describe(),
             perception.describe(),
             wm_cfg.modules,
+            wm_cfg.backbone,
             wm_cfg.feature_dim(),
             opts.device_name
         ));
