@@ -2,10 +2,8 @@
 
 use burn::module::Module;
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::Device;
-use burn::tensor::Tensor;
-
 use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
 
 use super::activation::silu;
 use super::layer_norm::{layer_norm, layer_norm_silu};
