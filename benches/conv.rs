@@ -1,5 +1,5 @@
 //! Forward + backward of the visual VAE's convolutions: burn's modules against the gemm
-//! kernels in `octorm::model::conv` (forward and gradients by gemm), layer by layer at a
+//! kernels in `octorm::model::kernels::conv` (forward and gradients by gemm), layer by layer at a
 //! world-model batch of frames.
 //!
 //! `cargo bench --bench conv [-- FRAMES [REPEATS [STEM]]]` (default 512 frames, the reference's
@@ -11,7 +11,7 @@ use std::time::Instant;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2dConfig, ConvTranspose2dConfig};
 use burn::tensor::{Device, Distribution, Tensor};
-use octorm::model::conv;
+use octorm::model::kernels::conv;
 
 fn time<F: FnMut()>(repeats: usize, mut f: F) -> f64 {
     f();

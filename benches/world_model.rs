@@ -7,7 +7,7 @@
 
 use std::process::ExitCode;
 
-use octorm::model::bench::{BenchOptions, BenchParts, run};
+use octorm::bench::world_model::{BenchOptions, BenchParts, run};
 
 fn env_usize(name: &str, default: usize) -> Result<usize, String> {
     match std::env::var(name) {

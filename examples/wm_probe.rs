@@ -27,7 +27,8 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use octorm::model::{RewardProbe, WorldModelOptimizer};
 use octorm::replay::Batch;
-use octorm::train::{checkpoint, settings, to_model_batch};
+use octorm::train::step::to_model_batch;
+use octorm::train::{checkpoint, settings};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::io::Write;
@@ -58,7 +59,7 @@ fn main() -> anyhow::Result<()> {
         settings::world_model_config(&config, space, w.obj_dim)
     };
     if let Some(lr) = args.get(2) {
-        wm_cfg.lr = lr.parse()?;
+        wm_cfg.learning_rate = lr.parse()?;
     }
     if let Ok(w) = std::env::var("OCTORM_PROBE_KL_WEIGHT") {
         let w: f32 = w.parse()?;
@@ -70,7 +71,11 @@ fn main() -> anyhow::Result<()> {
     }
     let (replay, _) =
         checkpoint::load_replay(&ckpt, settings::replay_config(&config, wm_cfg.obj_dim))?;
-    println!("replay: {} steps; lr {}", replay.len(), wm_cfg.lr);
+    println!(
+        "replay: {} steps; lr {}",
+        replay.len(),
+        wm_cfg.learning_rate
+    );
     let device = Device::flex().autodiff();
     let mut wm = wm_cfg.init(&device);
     let mut optim = WorldModelOptimizer::new(&wm_cfg);
@@ -254,7 +259,7 @@ fn write_export(
         "steps": steps, "batch_size": b, "batch_length": t, "replay_steps": n,
         "num_objects": k, "obj_dim": d, "image_size": s, "num_actions": cfg.num_actions,
         "multi_binary": cfg.multi_binary, "modules": format!("{:?}", cfg.modules),
-        "learning_rate": cfg.lr, "synthetic_reward": synth,
+        "learning_rate": cfg.learning_rate, "synthetic_reward": synth,
     });
     std::fs::write(
         dir.join("probe.json"),

@@ -1,10 +1,15 @@
 //! octorm: object-centric model-based reinforcement learning (OC-STORM) in Rust.
 //!
-//! Data flows one way: [`env`] → [`objects`] → [`replay`] → [`model`] (world model,
-//! imagination) → [`agent`] (actor-critic) → [`env`]. The binary is a thin layer over [`cli`].
+//! Data flows one way: [`env`] → [`objects`] → [`replay`] → [`model`] (world model) →
+//! [`agent`] (imagination, actor-critic) → [`env`]. [`train`] drives that loop (and scores a
+//! trained agent); [`config`] holds every setting. The binary is a thin layer over [`cli`],
+//! which dispatches to one file per subcommand in [`commands`]; [`bench`] holds what `octorm
+//! bench` times. Around them: [`device`] (flex, wgpu, cuda), [`plot`] and [`video`] (curves and
+//! GIFs), [`logging`], [`alloc`], and [`hk_bridge`], the game side of Hollow Knight.
 
 pub mod agent;
 pub mod alloc;
+pub mod bench;
 pub mod cli;
 pub mod commands;
 pub mod config;

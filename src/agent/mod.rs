@@ -1,10 +1,12 @@
-//! The DreamerV3-style actor-critic (SPEC.md section 4), trained only on imagined trajectories.
+//! The DreamerV3-style actor-critic (docs/method.md section 4), trained only on imagined trajectories.
 //!
 //! - [`policy`]: action distributions (categorical for Atari, independent keys for Hollow
 //!   Knight): sampling, log-probabilities, entropy.
 //! - [`returns`]: λ-returns and the percentile return normaliser.
+//! - [`imagination`]: the imagined trajectories the actor-critic trains on.
 //! - this module: the actor and critic networks, the slow critic and the update.
 
+pub mod imagination;
 pub mod policy;
 pub mod returns;
 
@@ -13,8 +15,8 @@ use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::model::kernels::linear::linear;
 use crate::model::layers::Mlp;
-use crate::model::linear::linear;
 use crate::model::losses::TwoHot;
 use crate::model::optim::ClippedAdam;
 use policy::PolicyKind;
@@ -71,8 +73,10 @@ pub struct AgentConfig {
     pub gamma: f32,
     pub lambda: f32,
     pub entropy_coef: f32,
-    pub lr: f64,
-    pub adam_eps: f32,
+    #[serde(alias = "lr")]
+    pub learning_rate: f64,
+    #[serde(alias = "adam_eps")]
+    pub adam_epsilon: f32,
     pub grad_clip: f32,
     pub slow_critic_decay: f32,
     pub return_norm_decay: f32,
@@ -91,19 +95,21 @@ pub struct AgentConfig {
 impl AgentConfig {
     /// The paper's actor-critic over `feature_dim` features.
     pub fn paper(feature_dim: usize, policy: PolicyKind) -> Self {
+        // The critic's bins span the reward bins' range, as in the reference.
+        let rewards = crate::model::WorldModelConfig::default();
         Self {
             feature_dim,
             policy,
             hidden: 512,
             layers: 3,
             critic_bins: 255,
-            critic_low: -20.0,
-            critic_high: 20.0,
+            critic_low: rewards.reward_low,
+            critic_high: rewards.reward_high,
             gamma: 0.985,
             lambda: 0.95,
             entropy_coef: 1e-3,
-            lr: 3e-5,
-            adam_eps: 1e-5,
+            learning_rate: 3e-5,
+            adam_epsilon: 1e-5,
             grad_clip: 100.0,
             slow_critic_decay: 0.98,
             return_norm_decay: 0.99,
@@ -254,7 +260,13 @@ impl Agent {
     pub fn new(config: AgentConfig, device: &Device) -> Self {
         Self {
             nets: config.init(device),
-            optim: ClippedAdam::new(config.lr, config.adam_eps, 0.9, 0.999, config.grad_clip),
+            optim: ClippedAdam::new(
+                config.learning_rate,
+                config.adam_epsilon,
+                0.9,
+                0.999,
+                config.grad_clip,
+            ),
             normalizer: ReturnNormalizer::new(
                 config.return_norm_decay,
                 config.return_percentile_low,
@@ -288,7 +300,7 @@ impl Agent {
         self.nets.actor.forward(features)
     }
 
-    /// One update of actor and critic on imagined trajectories (SPEC.md section 4):
+    /// One update of actor and critic on imagined trajectories (docs/method.md section 4):
     /// λ-returns from the critic, REINFORCE with percentile-normalised advantages and an entropy
     /// bonus, two-hot critic regression to the returns and to the slow critic (its λ-return or
     /// its value, [`SlowCriticTarget`]), global-norm clipping, Adam, then the slow critic's EMA
@@ -523,6 +535,25 @@ mod tests {
         assert_eq!(old.critic_init, CriticInit::Zeros);
     }
 
+    /// Checkpoints from before the renames to the TOML names (issue 35) hold `lr` and
+    /// `adam_eps`.
+    #[test]
+    fn old_field_names_still_load() {
+        let cfg = AgentConfig {
+            learning_rate: 1e-3,
+            adam_epsilon: 1e-7,
+            ..tiny(PolicyKind::Categorical(3))
+        };
+        let mut json = serde_json::to_value(&cfg).unwrap();
+        let fields = json.as_object_mut().unwrap();
+        for (new, old) in [("learning_rate", "lr"), ("adam_epsilon", "adam_eps")] {
+            let value = fields.remove(new).unwrap();
+            fields.insert(old.to_string(), value);
+        }
+        let old: AgentConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(old, cfg);
+    }
+
     #[test]
     fn slow_critic_is_an_ema_of_the_critic() {
         let device = Device::flex();
@@ -549,7 +580,7 @@ mod tests {
     fn an_update_improves_the_critic_and_reports_every_metric() {
         let device = Device::flex().autodiff();
         let cfg = AgentConfig {
-            lr: 1e-3,
+            learning_rate: 1e-3,
             ..tiny(PolicyKind::Categorical(3))
         };
         let mut agent = Agent::new(cfg, &device);
@@ -597,7 +628,7 @@ mod tests {
     fn the_importance_ratio_is_reinforce_on_policy_and_reweights_off_policy() {
         let device = Device::flex().autodiff();
         let cfg = AgentConfig {
-            lr: 1e-3,
+            learning_rate: 1e-3,
             ..tiny(PolicyKind::Categorical(3))
         };
         let (b, l) = (6, 4);

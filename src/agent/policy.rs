@@ -2,7 +2,7 @@
 //! or independent Bernoulli keys (Hollow Knight's W A S D J K L I), whose entropy is the sum of
 //! the keys' entropies.
 
-use crate::model::activation::{log_softmax, softmax};
+use crate::model::kernels::activation::{log_softmax, softmax};
 use burn::tensor::activation::log_sigmoid;
 use burn::tensor::{Distribution, Int, Tensor};
 use rand::Rng;

@@ -1,9 +1,79 @@
 //! `octorm bench`: timings in the shape of the paper's runtime table.
 
-use crate::cli::{ExtractorBenchArgs, TrainStepBenchArgs, WorldModelBenchArgs};
-use crate::model::bench::{BenchOptions, BenchParts, run};
+use super::ConfigArgs;
+use crate::bench::world_model::{BenchOptions, BenchParts, run};
+use crate::device::DeviceChoice;
 use anyhow::Context;
+use clap::{Args, Subcommand};
 use std::process::ExitCode;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// A world-model gradient step and a 512 x 16 imagination (context 4), in ms per part.
+    WorldModel(WorldModelBenchArgs),
+    /// Per-frame latency of the configured object extractor on random-policy frames, in total
+    /// and per model graph (Cutie, SAM2).
+    Extractor(ExtractorBenchArgs),
+    /// The amortised train step as training runs it (world-model update, imagination and
+    /// actor-critic updates per train.imagine_every), per part, and the policy's sample step.
+    TrainStep(TrainStepBenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct WorldModelBenchArgs {
+    /// Cases: small, paper-both-k2, paper-both-k3, paper-visual, paper-objects-k2,
+    /// target-both-k2, or all.
+    #[arg(default_value = "small")]
+    pub cases: Vec<String>,
+    /// Timed repetitions per part (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Untimed repetitions first.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Which parts: all, train or imagine.
+    #[arg(long, default_value = "all", value_parser = ["all", "train", "imagine"])]
+    pub parts: String,
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
+
+#[derive(Debug, Args)]
+pub struct ExtractorBenchArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Timed frames (one episode's worth of steady state after the warm-up).
+    #[arg(long, default_value_t = 60)]
+    pub frames: usize,
+    /// Untimed frames first (working memory fills in 5 x 4 = 20 frames for Cutie).
+    #[arg(long, default_value_t = 20)]
+    pub warmup: usize,
+    /// Seed for the environment and the random actions.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainStepBenchArgs {
+    /// Cases: cpu-both-k2, cpu-visual, cpu-objects-k2, paper-both-k2, small, or all (every case
+    /// but small).
+    #[arg(default_value = "cpu-both-k2")]
+    pub cases: Vec<String>,
+    /// Timed schedule cycles (imagine_every train steps each; the median is reported).
+    #[arg(long, default_value_t = 2)]
+    pub reps: usize,
+    /// Untimed cycles first.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Time only the policy sample steps (on the untrained model: the same work), skipping the
+    /// train step's minutes.
+    #[arg(long)]
+    pub policy_only: bool,
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
 
 pub fn world_model(args: WorldModelBenchArgs) -> anyhow::Result<ExitCode> {
     let device = args
@@ -33,7 +103,7 @@ pub fn train_step(args: TrainStepBenchArgs) -> anyhow::Result<ExitCode> {
         .open()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
     println!("device: {}", args.device.concrete());
-    crate::train::bench::run(
+    crate::bench::train_step::run(
         &args.cases,
         &device,
         args.warmup,

@@ -1,12 +1,19 @@
 //! `octorm devices`: which backends this binary has, which device (and wgpu adapter) a
 //! `--device` value opens, and a quick check that it computes.
 
-use crate::cli::DevicesArgs;
-use crate::device::compiled_backends;
+use crate::device::{DeviceChoice, compiled_backends};
 use anyhow::Context;
 use burn::tensor::{Distribution, Tensor};
+use clap::Args;
 use std::process::ExitCode;
 use std::time::Instant;
+
+#[derive(Debug, Args)]
+pub struct DevicesArgs {
+    /// Device to check: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+}
 
 pub fn run(args: DevicesArgs) -> anyhow::Result<ExitCode> {
     println!("built-in backends: {}", compiled_backends().join(", "));

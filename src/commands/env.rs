@@ -1,16 +1,33 @@
 //! `octorm env`: build the configured environment, run random actions, report what it is,
 //! how fast it runs and a digest of everything it showed.
 
-use crate::cli::EnvArgs;
+use super::ConfigArgs;
 use crate::config;
-use crate::env::{self, ActionSpace, AreaResize, Frame};
+use crate::env::probe::{self, RandomRun};
+use crate::env::{self, ActionSpace, Frame};
 use crate::video::GifWriter;
 use anyhow::Context;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use sha2::{Digest, Sha256};
+use clap::Args;
+use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+
+#[derive(Debug, Args)]
+pub struct EnvArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// Agent steps to run.
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    /// Seed for the environment and the random actions.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write the observations as an animated GIF.
+    #[arg(long, value_name = "FILE")]
+    pub gif: Option<PathBuf>,
+    /// Write the last observation as a PNG, with its 64x64 visual input beside it.
+    #[arg(long, value_name = "FILE")]
+    pub png: Option<PathBuf>,
+}
 
 pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
     let loaded = config::load(&args.config.config, &args.config.overrides)?;
@@ -18,13 +35,11 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
     let mut env = env::make(cfg).context("cannot build the environment")?;
     let (w, h) = env.frame_size();
     let side = cfg.image_size as usize;
-    let mut resize = AreaResize::new((w, h), (side, side));
     println!("config: {}", loaded.source_name);
     println!("env: {}", env.describe());
     println!("frame: {h}x{w} (HxW) RGB; visual input {side}x{side} RGB (area filter)");
-    let space = env.action_space();
     let names = env.action_names();
-    match space {
+    match env.action_space() {
         ActionSpace::Discrete(n) => println!("actions: Discrete({n}): {}", names.join(" ")),
         ActionSpace::MultiBinary(n) => println!("actions: MultiBinary({n}): {}", names.join(" ")),
     }
@@ -34,54 +49,12 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
         .as_deref()
         .map(|p| GifWriter::create(p, 67).with_context(|| format!("cannot create {}", p.display())))
         .transpose()?;
-    // The actions get their own stream so changing the policy never changes the env's draws.
-    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0x9e37_79b9_7f4a_7c15);
-    let mut digest_full = Sha256::new();
-    let mut digest_small = Sha256::new();
-    let mut small = Frame::new(side, side);
-    let mut observed = 0u64;
-    let mut record = |frame: &Frame, small: &Frame| -> anyhow::Result<()> {
-        digest_full.update(&frame.data);
-        digest_small.update(&small.data);
-        observed += 1;
-        if let Some(g) = gif.as_mut() {
-            g.push(frame).context("cannot write the GIF")?;
-        }
-        Ok(())
-    };
+    let ran = probe::random_run(env.as_mut(), args.steps, args.seed, side, |frame| {
+        gif.as_mut()
+            .map_or(Ok(()), |g| g.push(frame).context("cannot write the GIF"))
+    })?;
 
-    // Only env steps and resizes are timed: hashing and GIF encoding are reporting overhead.
-    let mut busy = Duration::ZERO;
-    let t = Instant::now();
-    let mut frame = env.reset(Some(args.seed))?.frame;
-    resize.apply_into(&frame, &mut small);
-    busy += t.elapsed();
-    record(&frame, &small)?;
-
-    let (mut episodes, mut ep_return, mut returns, mut lives_lost) = (0u64, 0f64, Vec::new(), 0u64);
-    for _ in 0..args.steps {
-        let action = space.random(&mut rng);
-        let t = Instant::now();
-        let step = env.step(&action)?;
-        frame = step.observation.frame;
-        resize.apply_into(&frame, &mut small);
-        busy += t.elapsed();
-        record(&frame, &small)?;
-        ep_return += f64::from(step.reward);
-        lives_lost += u64::from(step.life_lost);
-        if step.terminated || step.truncated {
-            episodes += 1;
-            returns.push(ep_return);
-            ep_return = 0.0;
-            let t = Instant::now();
-            frame = env.reset(None)?.frame;
-            resize.apply_into(&frame, &mut small);
-            busy += t.elapsed();
-            record(&frame, &small)?;
-        }
-    }
-
-    let secs = busy.as_secs_f64().max(1e-9);
+    let secs = ran.busy.as_secs_f64().max(1e-9);
     let steps_per_s = args.steps as f64 / secs;
     let raw = match cfg.kind {
         config::EnvKind::Atari => format!(
@@ -94,28 +67,12 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
         "ran {} steps in {secs:.3} s: {steps_per_s:.0} steps/s{raw}, {side}x{side} resize included",
         args.steps
     );
-    let shown: Vec<String> = returns.iter().map(|r| format!("{r}")).collect();
-    println!(
-        "episodes finished: {episodes}{}; lives lost: {lives_lost}; return so far in the open episode: {ep_return}",
-        if shown.is_empty() {
-            String::new()
-        } else {
-            format!(" (returns {})", shown.join(", "))
-        }
-    );
-    println!(
-        "observations: {observed}; sha256 of {h}x{w} frames: {:x}",
-        digest_full.finalize()
-    );
-    println!(
-        "observations: {observed}; sha256 of {side}x{side} frames: {:x}",
-        digest_small.finalize()
-    );
+    print_digests(&ran, (w, h), side);
     if let Some(path) = &args.gif {
         println!("wrote {}", path.display());
     }
     if let Some(path) = &args.png {
-        side_by_side(&frame, &small)
+        side_by_side(&ran.last, &ran.last_small)
             .save_png(path)
             .with_context(|| format!("cannot write {}", path.display()))?;
         println!(
@@ -124,6 +81,30 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The episodes, lives and observation digests of a run.
+fn print_digests(ran: &RandomRun, (w, h): (usize, usize), side: usize) {
+    let shown: Vec<String> = ran.returns.iter().map(|r| format!("{r}")).collect();
+    println!(
+        "episodes finished: {}{}; lives lost: {}; return so far in the open episode: {}",
+        ran.returns.len(),
+        if shown.is_empty() {
+            String::new()
+        } else {
+            format!(" (returns {})", shown.join(", "))
+        },
+        ran.lives_lost,
+        ran.open_return
+    );
+    println!(
+        "observations: {}; sha256 of {h}x{w} frames: {}",
+        ran.observed, ran.digest_full
+    );
+    println!(
+        "observations: {}; sha256 of {side}x{side} frames: {}",
+        ran.observed, ran.digest_small
+    );
 }
 
 /// The full frame with the small one to its right, top-aligned, on black.

@@ -1,38 +1,92 @@
 //! `octorm hk-bridge`: the game side of Hollow Knight training. The arguments are validated
 //! into [`Plan`] first (address, token, key map, scripts, sizes), so a bad flag is an error
-//! before anything is opened; then the window is found, the keyboard opened, the log followed
-//! and the listener bound, and [`crate::hk_bridge::server::Bridge`] serves until Ctrl-C (exit
-//! code 130, every key released).
+//! before anything is opened; then [`crate::hk_bridge::session`] finds the window, opens the
+//! keyboard, follows the log and binds the listener, and [`crate::hk_bridge::server::Bridge`]
+//! serves until Ctrl-C (exit code 130, every key released). This file prints what was opened.
 
-use crate::cli::HkBridgeArgs;
 use crate::env::hollow_knight::protocol::{FrameEncoding, MAX_FRAME_SIDE, MAX_KEYS};
 use crate::hk_bridge::capture::Crop;
-use crate::hk_bridge::keys::{KeyName, parse_key_map};
-use crate::hk_bridge::script::{ResetStep, parse_script};
+use crate::hk_bridge::keys::parse_key_map;
+use crate::hk_bridge::script::parse_script;
+use crate::hk_bridge::session::Plan;
 use anyhow::{Context, bail};
-use std::net::{SocketAddr, ToSocketAddrs};
+use clap::Args;
+use std::net::ToSocketAddrs;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-/// The validated arguments.
-#[derive(Debug)]
-pub struct Plan {
-    pub listen: SocketAddr,
+/// `octorm hk-bridge`; every flag is checked before the bridge listens.
+#[derive(Debug, Args)]
+pub struct HkBridgeArgs {
+    /// Address to listen on. Anything but a loopback address needs --token or --token-file;
+    /// open only this port to the training machine (the connection is not encrypted).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:7799")]
+    pub listen: String,
+    /// The shared token the trainer must send (its `env.token`).
+    #[arg(long, value_name = "TOKEN", conflicts_with = "token_file")]
     pub token: Option<String>,
+    /// A file holding the shared token (its contents, trimmed; the trainer's `env.token_file`).
+    #[arg(long, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+    /// The game window: the first window whose title is this, or else contains it
+    /// (case-insensitive).
+    #[arg(long, value_name = "TITLE", default_value = "Hollow Knight")]
     pub window: String,
-    pub log: PathBuf,
+    /// The event mod's log (default on Windows: %USERPROFILE%\AppData\LocalLow\Team
+    /// Cherry\Hollow Knight\custom_log.log; required elsewhere).
+    #[arg(long, value_name = "FILE")]
+    pub log: Option<PathBuf>,
+    /// Agent steps per second the bridge paces itself to (the paper: 9).
+    #[arg(long, default_value_t = 9.0)]
     pub fps: f64,
-    pub crop: Crop,
-    pub size: Option<(u32, u32)>,
-    pub encoding: FrameEncoding,
-    pub keys: Vec<KeyName>,
+    /// Pixels cut from the captured window's sides (title bar, borders): LEFT,TOP,RIGHT,BOTTOM.
+    #[arg(long, value_name = "L,T,R,B", default_value = "0,0,0,0")]
+    pub crop: String,
+    /// Frame size sent, WIDTHxHEIGHT (default: the cropped window's size at start; the
+    /// reference's client area is 1275x711). Captures of another size are resized.
+    #[arg(long, value_name = "WxH")]
+    pub size: Option<String>,
+    /// How frames are sent: rgb8 (raw, fastest on a LAN) or png (smaller, slower to encode).
+    #[arg(long, default_value = "rgb8", value_parser = ["rgb8", "png"])]
+    pub encoding: String,
+    /// The key held for each bit of a step's mask, bit 0 first: letters, digits, up, down,
+    /// left, right, space, enter, escape, tab, shift, ctrl, alt. The trainer needs 8 (W A S D
+    /// J K L I: up, left, down, right, attack, jump, dash, spell, as bound in the game).
+    #[arg(long, value_name = "KEYS", default_value = "w,a,s,d,j,k,l,i")]
+    pub keys: String,
+    /// The boss being fought, announced to the trainer (Mawlek, HornetProtector, MantisLords,
+    /// MageLord, GodTamer, HKPrime).
+    #[arg(long, default_value = "Mawlek")]
     pub boss: String,
-    pub watchdog: Duration,
+    /// Seconds without a Step during a fight after which every key is released and the
+    /// episode is truncated.
+    #[arg(long, value_name = "SECS", default_value_t = 3.0)]
+    pub watchdog: f64,
+    /// The player's health when a fight starts (masks).
+    #[arg(long, default_value_t = 9)]
     pub max_hp: i64,
+    /// The hub scene: the log's change back to it ends a fight.
+    #[arg(long, value_name = "SCENE", default_value = "GG_Workshop")]
     pub hub: String,
-    pub reset: Vec<ResetStep>,
-    pub first_reset: Vec<ResetStep>,
+    /// How a reset gets from the hub into a fight, after the first: steps `hub:SECS` (wait for
+    /// the hub), `wait:SECS`, `tap:KEY`, `fight:SECS` (wait for the fight's scene), or `none`.
+    #[arg(
+        long,
+        value_name = "STEPS",
+        default_value = crate::hk_bridge::script::DEFAULT_RESET
+    )]
+    pub reset_script: String,
+    /// The first reset's script (the knight already stands at the statue).
+    #[arg(
+        long,
+        value_name = "STEPS",
+        default_value = crate::hk_bridge::script::DEFAULT_FIRST_RESET
+    )]
+    pub first_reset_script: String,
+    /// Capture one frame into this PNG, print its size and exit (to check the window and
+    /// --crop before training).
+    #[arg(long, value_name = "FILE")]
     pub snapshot: Option<PathBuf>,
 }
 
@@ -160,73 +214,28 @@ fn serve(_plan: Plan) -> anyhow::Result<ExitCode> {
 
 #[cfg(feature = "bridge")]
 fn serve(plan: Plan) -> anyhow::Result<ExitCode> {
-    use crate::env::hollow_knight::protocol::{self, GameConfig};
-    use crate::hk_bridge::capture::{Capture, WindowCapture, fit};
-    use crate::hk_bridge::feed::EventFeed;
-    use crate::hk_bridge::input::SystemKeyboard;
-    use crate::hk_bridge::keys::HeldKeys;
-    use crate::hk_bridge::server::{Bridge, Settings};
+    use crate::hk_bridge::session::{self, Opened};
     use std::io::Write;
-    use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, Ordering};
 
-    let mut capture = WindowCapture::open(&plan.window, plan.crop)
-        .map_err(anyhow::Error::msg)
-        .context("cannot find the game window")?;
-    let first = capture
-        .grab()
-        .map_err(anyhow::Error::msg)
-        .context("cannot capture the game window")?;
-    let (width, height) = plan
-        .size
-        .unwrap_or((first.width as u32, first.height as u32));
-    if let Some(path) = &plan.snapshot {
-        let frame = fit(first, width, height);
-        let png = protocol::encode_png(&frame)?;
-        std::fs::write(path, png).with_context(|| format!("cannot write {}", path.display()))?;
-        println!(
-            "{}: {width}x{height} from the {}",
-            path.display(),
-            capture.describe()
-        );
-        return Ok(ExitCode::SUCCESS);
-    }
-    let keyboard = SystemKeyboard::open().map_err(anyhow::Error::msg)?;
-    let keys = HeldKeys::new(plan.keys.clone(), keyboard);
-    if !plan.log.exists() {
-        tracing::warn!(
-            "the event log {} does not exist yet; it is read from its start once the game writes it",
-            plan.log.display()
-        );
-    }
-    let feed = EventFeed::new(&plan.log, &plan.hub)
-        .with_context(|| format!("cannot read the event log {}", plan.log.display()))?;
-    let game = GameConfig {
-        fps: plan.fps,
-        width,
-        height,
-        encoding: plan.encoding,
-        keys: plan.keys.iter().map(|k| k.to_string()).collect(),
-        boss: plan.boss.clone(),
+    let ready = match session::open(&plan)? {
+        Opened::Snapshot {
+            path,
+            width,
+            height,
+            source,
+        } => {
+            println!("{}: {width}x{height} from the {source}", path.display());
+            return Ok(ExitCode::SUCCESS);
+        }
+        Opened::Ready(ready) => ready,
     };
-    let settings = Settings {
-        game: game.clone(),
-        token: plan.token.clone(),
-        watchdog: plan.watchdog,
-        max_hp: plan.max_hp,
-        reset: plan.reset.clone(),
-        first_reset: plan.first_reset.clone(),
-    };
-    let listener = std::net::TcpListener::bind(plan.listen)
-        .with_context(|| format!("cannot listen on {}", plan.listen))?;
-    let local = listener.local_addr()?;
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
-        .context("cannot install the Ctrl-C handler")?;
+    let game = &ready.game;
     println!(
-        "octorm hk-bridge: listening on {local} for the trainer; the {}, {width}x{height} {} frames at {} steps/s, keys {}, boss {}, log {}{}",
-        capture.describe(),
+        "octorm hk-bridge: listening on {} for the trainer; the {}, {}x{} {} frames at {} steps/s, keys {}, boss {}, log {}{}",
+        ready.local,
+        ready.source,
+        game.width,
+        game.height,
         game.encoding,
         game.fps,
         game.keys.join(" "),
@@ -239,8 +248,7 @@ fn serve(plan: Plan) -> anyhow::Result<ExitCode> {
         }
     );
     std::io::stdout().flush()?;
-    let mut bridge = Bridge::new(settings, capture, keys, feed, stop);
-    bridge.serve(listener).context("the bridge stopped")?;
+    ready.serve()?;
     println!("octorm hk-bridge: stopped (Ctrl-C); every key released");
     Ok(ExitCode::from(130))
 }

@@ -1,66 +1,55 @@
 //! `octorm train`: train an agent as a config says, or continue a run with `--resume`.
 
-use crate::cli::TrainArgs;
-use crate::config::{self, Config, Progress};
-use crate::train::{self, TrainOptions, checkpoint};
+use crate::config::{self, Progress};
+use crate::device::DeviceChoice;
+use crate::train::resume::RunConfig;
+use crate::train::{self, TrainOptions};
 use anyhow::Context;
+use clap::Args;
 use std::io::IsTerminal;
-use std::path::Path;
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Config file: a path, or a shipped config such as `atari/pong.toml` (not with --resume,
+    /// which uses the run's own config).
+    #[arg(long, short, value_name = "FILE", required_unless_present = "resume")]
+    pub config: Option<String>,
+    /// Override a config value, e.g. `--set train.total_steps=5000` (repeatable).
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceChoice,
+    /// Run directory (default: `<logging.run_root>/<config name>-<timestamp>`).
+    #[arg(long, value_name = "DIR", conflicts_with = "resume")]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in this directory from its latest checkpoint (with
+    /// `--set train.total_steps=N` to extend it).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "config")]
+    pub resume: Option<PathBuf>,
+    /// Test hook: make the world-model loss NaN at this train step.
+    #[arg(long, hide = true)]
+    pub inject_nan_at: Option<u64>,
+}
+
 pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
-    // `record` is the config as the run records it; `config` what this invocation trains with
-    // (they differ only in train.total_steps when a resumed run is extended).
-    let (config, record, name) = match (&args.resume, &args.config) {
-        (Some(resume), _) => {
-            // The run's own resolved config: a resumed run must train exactly as it started.
-            let ckpt = checkpoint::resolve(resume)?;
-            let meta = checkpoint::load_meta(&ckpt)?;
-            let source = ckpt.join("meta.json").display().to_string();
-            let original = config::parse(&source, &meta.config, &[])?;
-            let extended = config::parse(&source, &meta.config, &args.overrides)?;
-            let mut same = extended.clone();
-            same.train.total_steps = original.train.total_steps;
-            if same != original {
-                anyhow::bail!(
-                    "--resume continues a run with its own config; only --set train.total_steps=N (to extend it) may be given"
-                );
-            }
-            let name = resume
-                .file_name()
-                .map_or("run".into(), |n| n.to_string_lossy().into_owned());
-            let mut extended = extended;
-            // A run from before the key trains on with the backbone its checkpoint holds.
-            extended
-                .world_model
-                .backbone
-                .get_or_insert(meta.world_model.backbone);
-            (extended, resolved_toml(&original), name)
-        }
-        (None, Some(path)) => {
-            let loaded = config::load(path, &args.overrides)?;
-            let name = Path::new(path)
-                .file_stem()
-                .map_or("run".into(), |s| s.to_string_lossy().into_owned());
-            let mut config = loaded.config;
-            // Written out, so the run's config.toml says which model it trains.
-            let modules = config.world_model.modules;
-            config
-                .world_model
-                .backbone
-                .get_or_insert(config::Backbone::reference_for(modules));
-            let record = resolved_toml(&config);
-            (config, record, name)
-        }
+    let RunConfig {
+        mut config,
+        record,
+        name,
+    } = match (&args.resume, &args.config) {
+        (Some(resume), _) => RunConfig::resume(resume, &args.overrides)?,
+        (None, Some(path)) => RunConfig::new_run(path, &args.overrides)?,
         (None, None) => unreachable!("clap requires --config without --resume"),
     };
     let (device, adapter) = args
         .device
         .open_with_adapter()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
-    let mut config = config;
     config.objects.onnx.gpu_device = Some(args.device.is_gpu());
     let interrupted = Arc::new(AtomicBool::new(false));
     {
@@ -69,18 +58,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         // successor: the flag is already set, so the loop stops at its next step regardless.
         let _ = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst));
     }
-    let progress_bar = match config.logging.progress {
-        Progress::Bar => true,
-        Progress::Plain => false,
-        Progress::Auto => std::io::stdout().is_terminal(),
-    };
     let opts = TrainOptions {
         device,
         device_name: args.device.describe(adapter.as_ref()),
         run_dir: args.run_dir.clone(),
         resume: args.resume.clone(),
         name,
-        progress_bar,
+        progress_bar: match config.logging.progress {
+            Progress::Bar => true,
+            Progress::Plain => false,
+            Progress::Auto => std::io::stdout().is_terminal(),
+        },
         inject_nan_at: args.inject_nan_at,
         interrupted,
     };
@@ -89,38 +77,33 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         opts.device_name,
         config.train.total_steps,
         config.train.train_ratio,
-        match (config.world_model.modules, config.world_model.backbone) {
-            (config::Modules::Both, _) => "objects + visual",
-            (config::Modules::Objects, _) => "objects-only",
-            (config::Modules::Visual, Some(config::Backbone::SpatialTemporal)) =>
-                "visual-only spatial-temporal",
-            (config::Modules::Visual, _) => "visual-only (STORM)",
-        }
+        model_name(&config.world_model)
     );
     let summary = train::train(&config, &record, &opts)?;
+    let ended = if summary.interrupted {
+        "interrupted"
+    } else {
+        "finished"
+    };
     println!(
-        "{} after {} env steps, {} train steps, {} episodes",
-        if summary.interrupted {
-            "interrupted"
-        } else {
-            "finished"
-        },
-        summary.env_steps,
-        summary.train_steps,
-        summary.episodes
+        "{ended} after {} env steps, {} train steps, {} episodes",
+        summary.env_steps, summary.train_steps, summary.episodes
     );
     println!("run directory: {}", summary.run_dir.display());
     if let Some(c) = &summary.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    Ok(if summary.interrupted {
-        ExitCode::from(130)
-    } else {
-        ExitCode::SUCCESS
-    })
+    Ok(ExitCode::from(if summary.interrupted { 130 } else { 0 }))
 }
 
-/// The config as the run records it: every field, defaults included.
-pub fn resolved_toml(config: &Config) -> String {
-    toml::to_string_pretty(config).expect("a config serialises to TOML")
+/// The world model as the start-up line names it.
+fn model_name(wm: &config::WorldModelSection) -> &'static str {
+    match (wm.modules, wm.backbone) {
+        (config::Modules::Both, _) => "objects + visual",
+        (config::Modules::Objects, _) => "objects-only",
+        (config::Modules::Visual, Some(config::Backbone::SpatialTemporal)) => {
+            "visual-only spatial-temporal"
+        }
+        (config::Modules::Visual, _) => "visual-only (STORM)",
+    }
 }

@@ -1,12 +1,29 @@
 //! The TOML schema: one struct per section, every field defaulting to the paper's value
-//! (`shared/reference/SPEC.md`). These are the user-facing settings; model and training code
-//! convert them into their own config types.
+//! (`docs/method.md`). These are the user-facing settings; model and training code
+//! convert them into their own config types (`train::settings`).
+//!
+//! Where a setting is a field of [`WorldModelConfig`] or [`AgentConfig`], its default is read
+//! from there, so each of the paper's numbers is written once, in the layer that uses it;
+//! `train::settings` has a test that a default config describes exactly the paper's model
+//! and agent. Settings with no model-side counterpart (schedule, replay, environment) are
+//! written here.
 //!
 //! Every struct uses `#[serde(default)]`, so a config file names only what differs from the
 //! paper, and `deny_unknown_fields`, so a misspelt key is an error instead of a silent default.
 
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
+
+use crate::agent::AgentConfig;
+use crate::agent::policy::PolicyKind;
+use crate::model::WorldModelConfig;
+
+/// An `f32` paper value as the `f64` the TOML holds: the decimal it was written as (0.985),
+/// not the nearest `f64` to the `f32` (0.98500001430511474609375), so a default config reads
+/// and saves the paper's numbers.
+fn widen(x: f32) -> f64 {
+    x.to_string().parse().expect("an f32 prints as a decimal")
+}
 
 /// A whole run: environment, objects, world model, agent, training, evaluation and logging.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -25,12 +42,12 @@ pub struct Config {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EnvKind {
-    /// The Arcade Learning Environment, Atari 100k protocol (SPEC.md section 1).
+    /// The Arcade Learning Environment, Atari 100k protocol (docs/method.md section 1).
     #[default]
     Atari,
     /// The built-in toy game: catch a small falling ball over a moving background.
     Catch,
-    /// Hollow Knight boss fights (SPEC.md section 7), played over TCP through the game-side
+    /// Hollow Knight boss fights (docs/method.md section 7), played over TCP through the game-side
     /// bridge (`docs/hollow-knight-protocol.md`).
     HollowKnight,
 }
@@ -106,7 +123,7 @@ impl Default for EnvSection {
             noop_max: 30,
             max_episode_frames: 108_000,
             full_action_space: false,
-            image_size: 64,
+            image_size: WorldModelConfig::default().image_size as u32,
             address: "127.0.0.1:7799".into(),
             token: None,
             token_file: None,
@@ -311,42 +328,45 @@ pub struct WorldModelSection {
 
 impl Default for WorldModelSection {
     fn default() -> Self {
+        let m = WorldModelConfig::default();
+        let w = m.loss_weights;
         Self {
-            modules: Modules::Both,
+            modules: m.modules,
             backbone: None,
-            object_categoricals: 16,
-            object_classes: 16,
-            object_hidden: 1024,
-            object_embed: 256,
-            visual_categoricals: 32,
-            visual_classes: 32,
-            visual_channels: 32,
-            visual_stages: 4,
-            unimix: 0.01,
-            d_model: 256,
-            num_layers: 2,
-            num_heads: 4,
-            ffn_hidden: 512,
-            dropout: 0.1,
-            max_seq_len: 64,
-            reward_bins: 255,
-            reward_low: -20.0,
-            reward_high: 20.0,
-            free_bits: 1.0,
-            reconstruction_weight: 1.0,
-            reward_weight: 1.0,
-            termination_weight: 1.0,
-            dynamics_weight: 0.5,
-            representation_weight: 0.1,
-            learning_rate: 1e-4,
-            // PyTorch's default, which the reference's world-model Adam uses (burn's is 1e-5).
-            adam_epsilon: 1e-8,
-            grad_clip: 1000.0,
+            object_categoricals: m.object_categoricals,
+            object_classes: m.object_classes,
+            object_hidden: m.object_hidden,
+            object_embed: m.object_embed,
+            visual_categoricals: m.visual_categoricals,
+            visual_classes: m.visual_classes,
+            visual_channels: m.visual_channels,
+            // The model names the side the encoder stops at; the TOML, the halvings to it.
+            visual_stages: (m.image_size / m.vis_final_width).ilog2() as usize,
+            unimix: widen(m.unimix),
+            d_model: m.d_model,
+            num_layers: m.num_layers,
+            num_heads: m.num_heads,
+            ffn_hidden: m.ffn_hidden,
+            dropout: m.dropout,
+            max_seq_len: m.max_seq_len,
+            reward_bins: m.reward_bins,
+            reward_low: widen(m.reward_low),
+            reward_high: widen(m.reward_high),
+            free_bits: widen(m.free_bits),
+            // One TOML weight sets both modules' reconstruction terms.
+            reconstruction_weight: widen(w.reconstruction_objects),
+            reward_weight: widen(w.reward),
+            termination_weight: widen(w.termination),
+            dynamics_weight: widen(w.dynamics),
+            representation_weight: widen(w.representation),
+            learning_rate: m.learning_rate,
+            adam_epsilon: widen(m.adam_epsilon),
+            grad_clip: widen(m.grad_clip),
         }
     }
 }
 
-/// `[agent]`: the DreamerV3-style actor-critic (SPEC.md section 4).
+/// `[agent]`: the DreamerV3-style actor-critic (docs/method.md section 4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AgentSection {
@@ -377,29 +397,31 @@ pub struct AgentSection {
 
 impl Default for AgentSection {
     fn default() -> Self {
+        // Features and actions only size the networks, which these settings do not.
+        let a = AgentConfig::paper(1, PolicyKind::Categorical(2));
         Self {
-            hidden: 512,
-            layers: 3,
-            critic_bins: 255,
-            gamma: 0.985,
-            lambda: 0.95,
-            entropy_coef: 1e-3,
-            learning_rate: 3e-5,
-            adam_epsilon: 1e-5,
-            grad_clip: 100.0,
-            slow_critic_decay: 0.98,
-            return_norm_decay: 0.99,
-            return_percentile_low: 0.05,
-            return_percentile_high: 0.95,
-            slow_critic_target: SlowCriticTarget::default(),
-            lambda_bootstrap: LambdaBootstrap::default(),
-            return_norm_start: NormStart::default(),
-            critic_init: CriticInit::default(),
+            hidden: a.hidden,
+            layers: a.layers,
+            critic_bins: a.critic_bins,
+            gamma: widen(a.gamma),
+            lambda: widen(a.lambda),
+            entropy_coef: widen(a.entropy_coef),
+            learning_rate: a.learning_rate,
+            adam_epsilon: widen(a.adam_epsilon),
+            grad_clip: widen(a.grad_clip),
+            slow_critic_decay: widen(a.slow_critic_decay),
+            return_norm_decay: widen(a.return_norm_decay),
+            return_percentile_low: widen(a.return_percentile_low),
+            return_percentile_high: widen(a.return_percentile_high),
+            slow_critic_target: a.slow_critic_target,
+            lambda_bootstrap: a.lambda_bootstrap,
+            return_norm_start: a.return_norm_start,
+            critic_init: a.critic_init,
         }
     }
 }
 
-/// `[train]`: the schedule (SPEC.md section 5).
+/// `[train]`: the schedule (docs/method.md section 5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainSection {

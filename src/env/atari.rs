@@ -1,5 +1,5 @@
 //! The Atari adapter: ALE 0.6 (through `ale-sys`, ROMs bundled by `ale`) under the protocol of
-//! SPEC.md section 1.
+//! docs/method.md section 1.
 //!
 //! - no sticky actions by default (`repeat_action_probability = 0`; 0.25 gives "v5");
 //! - 1..=`noop_max` random no-op raw frames after each reset, drawn from a seeded RNG;
@@ -13,7 +13,8 @@
 //! The `ale` crate's wrapper has no setters and asserts on every `act`, so this module talks
 //! to `ale-sys` directly and uses `ale` only for the bundled ROM bytes.
 
-use super::{Action, ActionSpace, Env, EnvError, Frame, Observation, Step};
+use super::frame::Frame;
+use super::interface::{Action, ActionSpace, Env, EnvError, Observation, Step};
 use crate::config::EnvSection;
 use ale::BundledRom;
 use rand::{Rng, SeedableRng};
@@ -24,7 +25,6 @@ use std::sync::Once;
 
 macro_rules! roms {
     ($($name:literal => $variant:ident),* $(,)?) => {
-        const GAMES: &[&str] = &[$($name),*];
         fn bundled(name: &str) -> Option<BundledRom> {
             match name {
                 $($name => Some(BundledRom::$variant),)*
@@ -33,41 +33,7 @@ macro_rules! roms {
         }
     };
 }
-
-// Names are ALE's ROM names, which ALE 0.6 also uses (from the file name) to pick the game's
-// reward, lives and terminal rules.
-roms! {
-    "adventure" => Adventure, "air_raid" => AirRaid, "alien" => Alien, "amidar" => Amidar,
-    "assault" => Assault, "asterix" => Asterix, "asteroids" => Asteroids,
-    "atlantis" => Atlantis, "bank_heist" => BankHeist, "battle_zone" => BattleZone,
-    "beam_rider" => BeamRider, "berzerk" => Berzerk, "bowling" => Bowling,
-    "boxing" => Boxing, "breakout" => Breakout, "carnival" => Carnival,
-    "centipede" => Centipede, "chopper_command" => ChopperCommand,
-    "crazy_climber" => CrazyClimber, "defender" => Defender, "demon_attack" => DemonAttack,
-    "double_dunk" => DoubleDunk, "elevator_action" => ElevatorAction, "enduro" => Enduro,
-    "fishing_derby" => FishingDerby, "freeway" => Freeway, "frostbite" => Frostbite,
-    "gopher" => Gopher, "gravitar" => Gravitar, "hero" => Hero, "ice_hockey" => IceHockey,
-    "jamesbond" => JamesBond, "journey_escape" => JourneyEscape, "kaboom" => Kaboom,
-    "kangaroo" => Kangaroo, "krull" => Krull, "kung_fu_master" => KungFuMaster,
-    "montezuma_revenge" => MontezumaRevenge, "ms_pacman" => MsPacman,
-    "name_this_game" => NameThisGame, "phoenix" => Phoenix, "pitfall" => Pitfall,
-    "pong" => Pong, "pooyan" => Pooyan, "private_eye" => PrivateEye, "qbert" => QBert,
-    "riverraid" => RiverRaid, "road_runner" => RoadRunner, "robotank" => RoboTank,
-    "seaquest" => Seaquest, "skiing" => Skiing, "space_invaders" => SpaceInvaders,
-    "star_gunner" => StarGunner, "tennis" => Tennis, "time_pilot" => TimePilot,
-    "tutankham" => Tutankham, "up_n_down" => UpNDown, "venture" => Venture,
-    "video_pinball" => VideoPinball, "wizard_of_wor" => WizardOfWor,
-    "yars_revenge" => YarsRevenge, "zaxxon" => Zaxxon,
-}
-
-/// The Atari games whose ROMs ship with the binary.
-pub fn known_games() -> &'static [&'static str] {
-    GAMES
-}
-
-pub fn is_known_game(name: &str) -> bool {
-    bundled(name).is_some()
-}
+super::games::atari_games!(roms);
 
 /// ALE's action names, indexed by ALE action id.
 const ACTION_NAMES: [&str; 18] = [

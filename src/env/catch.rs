@@ -5,7 +5,8 @@
 //! paper's claim: small decisive objects are lost by pixel reconstruction and kept by object
 //! features. Object ids: 1 = ball, 2 = paddle.
 
-use super::{Action, ActionSpace, Env, EnvError, Frame, Observation, Step};
+use super::frame::Frame;
+use super::interface::{Action, ActionSpace, Env, EnvError, Observation, Step};
 use crate::config::CatchSection;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -4,7 +4,7 @@
 //! (Pong's ball, Breakout's bullet) fade instead of vanishing the way nearest-neighbour
 //! sampling can make them vanish.
 
-use super::Frame;
+use super::frame::Frame;
 
 /// A precomputed resize from one frame size to another.
 #[derive(Debug, Clone)]

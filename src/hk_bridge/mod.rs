@@ -10,10 +10,11 @@
 //!   window capture (`xcap`);
 //! - [`input`]: OS key events (`enigo`);
 //! - [`script`]: the reset script that walks the knight into a fight;
-//! - [`server`]: the loop that serves one trainer at a time.
+//! - [`server`]: the loop that serves one trainer at a time;
+//! - [`session`]: the validated options, and opening everything they name before serving.
 //!
-//! The OS parts (`capture::WindowCapture`, `input`) need the `bridge` cargo feature; the rest
-//! builds, and is unit-tested, without it.
+//! The OS parts (`capture::WindowCapture`, `input`, `session::open`) need the `bridge` cargo
+//! feature; the rest builds, and is unit-tested, without it.
 
 pub mod capture;
 pub mod feed;
@@ -22,3 +23,4 @@ pub mod input;
 pub mod keys;
 pub mod script;
 pub mod server;
+pub mod session;

@@ -120,26 +120,33 @@ pub struct WorldModelConfig {
     pub multi_binary: bool,
 
     /// Hidden width of the object encoder and decoder MLPs.
-    pub obj_hidden: usize,
+    #[serde(alias = "obj_hidden")]
+    pub object_hidden: usize,
     /// Width of the object embedding before the posterior logits.
-    pub obj_embed: usize,
+    #[serde(alias = "obj_embed")]
+    pub object_embed: usize,
     /// Number of categorical variables per object latent.
-    pub obj_categoricals: usize,
+    #[serde(alias = "obj_categoricals")]
+    pub object_categoricals: usize,
     /// Classes per object categorical.
-    pub obj_classes: usize,
+    #[serde(alias = "obj_classes")]
+    pub object_classes: usize,
 
     /// Side of the square frame the visual module sees.
     pub image_size: usize,
     /// Input channels of the frame.
     pub image_channels: usize,
     /// Channels after the first convolution; each further convolution doubles them.
-    pub vis_stem_channels: usize,
+    #[serde(alias = "vis_stem_channels")]
+    pub visual_channels: usize,
     /// Spatial side at which the convolutional encoder stops halving.
     pub vis_final_width: usize,
     /// Number of categorical variables of the visual latent.
-    pub vis_categoricals: usize,
+    #[serde(alias = "vis_categoricals")]
+    pub visual_categoricals: usize,
     /// Classes per visual categorical.
-    pub vis_classes: usize,
+    #[serde(alias = "vis_classes")]
+    pub visual_classes: usize,
 
     /// Transformer width D.
     pub d_model: usize,
@@ -168,9 +175,11 @@ pub struct WorldModelConfig {
     pub loss_weights: LossWeights,
 
     /// Adam learning rate.
-    pub lr: f64,
+    #[serde(alias = "lr")]
+    pub learning_rate: f64,
     /// Adam epsilon (PyTorch's default; burn's own default is 1e-5).
-    pub adam_eps: f32,
+    #[serde(alias = "adam_eps")]
+    pub adam_epsilon: f32,
     /// Adam beta 1.
     pub adam_beta1: f32,
     /// Adam beta 2.
@@ -188,16 +197,16 @@ impl Default for WorldModelConfig {
             obj_dim: 2048,
             num_actions: 18,
             multi_binary: false,
-            obj_hidden: 1024,
-            obj_embed: 256,
-            obj_categoricals: 16,
-            obj_classes: 16,
+            object_hidden: 1024,
+            object_embed: 256,
+            object_categoricals: 16,
+            object_classes: 16,
             image_size: 64,
             image_channels: 3,
-            vis_stem_channels: 32,
+            visual_channels: 32,
             vis_final_width: 4,
-            vis_categoricals: 32,
-            vis_classes: 32,
+            visual_categoricals: 32,
+            visual_classes: 32,
             d_model: 256,
             num_layers: 2,
             num_heads: 4,
@@ -210,8 +219,8 @@ impl Default for WorldModelConfig {
             reward_high: 20.0,
             free_bits: 1.0,
             loss_weights: LossWeights::default(),
-            lr: 1e-4,
-            adam_eps: 1e-8,
+            learning_rate: 1e-4,
+            adam_epsilon: 1e-8,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
             grad_clip: 1000.0,
@@ -254,12 +263,12 @@ impl WorldModelConfig {
 
     /// Size of one flattened object latent sample.
     pub fn obj_latent_dim(&self) -> usize {
-        self.obj_categoricals * self.obj_classes
+        self.object_categoricals * self.object_classes
     }
 
     /// Size of the flattened visual latent sample.
     pub fn vis_latent_dim(&self) -> usize {
-        self.vis_categoricals * self.vis_classes
+        self.visual_categoricals * self.visual_classes
     }
 
     /// Size of the actor-critic feature per step: object latents, object hidden states, visual
@@ -315,12 +324,12 @@ impl WorldModelConfig {
             ));
         }
         if self.modules.has_objects()
-            && (self.obj_categoricals == 0 || self.obj_classes < 2 || self.obj_hidden == 0)
+            && (self.object_categoricals == 0 || self.object_classes < 2 || self.object_hidden == 0)
         {
             return bad("object latents need categoricals > 0, classes >= 2, hidden > 0".into());
         }
         if self.modules.has_visual() {
-            if self.vis_categoricals == 0 || self.vis_classes < 2 {
+            if self.visual_categoricals == 0 || self.visual_classes < 2 {
                 return bad("visual latents need categoricals > 0 and classes >= 2".into());
             }
             self.visual_vae().conv_widths()?;
@@ -332,11 +341,11 @@ impl WorldModelConfig {
     pub fn object_vae(&self) -> ObjectVaeConfig {
         ObjectVaeConfig {
             obj_dim: self.obj_dim,
-            hidden: self.obj_hidden,
-            embed: self.obj_embed,
-            ffn_hidden: self.obj_embed * 2,
-            categoricals: self.obj_categoricals,
-            classes: self.obj_classes,
+            hidden: self.object_hidden,
+            embed: self.object_embed,
+            ffn_hidden: self.object_embed * 2,
+            categoricals: self.object_categoricals,
+            classes: self.object_classes,
             unimix: self.unimix,
             dropout: self.dropout,
         }
@@ -347,10 +356,10 @@ impl WorldModelConfig {
         VisualVaeConfig {
             image_size: self.image_size,
             channels: self.image_channels,
-            stem_channels: self.vis_stem_channels,
+            stem_channels: self.visual_channels,
             final_width: self.vis_final_width,
-            categoricals: self.vis_categoricals,
-            classes: self.vis_classes,
+            categoricals: self.visual_categoricals,
+            classes: self.visual_classes,
             unimix: self.unimix,
         }
     }
@@ -400,8 +409,8 @@ impl WorldModelConfig {
         ObjectPriorHeadConfig {
             d_model: self.d_model,
             ffn_hidden: self.ffn_hidden,
-            categoricals: self.obj_categoricals,
-            classes: self.obj_classes,
+            categoricals: self.object_categoricals,
+            classes: self.object_classes,
             unimix: self.unimix,
             dropout: self.dropout,
         }
@@ -411,8 +420,8 @@ impl WorldModelConfig {
     pub fn visual_prior(&self) -> VisualPriorHeadConfig {
         VisualPriorHeadConfig {
             d_model: self.d_model,
-            categoricals: self.vis_categoricals,
-            classes: self.vis_classes,
+            categoricals: self.visual_categoricals,
+            classes: self.visual_classes,
             unimix: self.unimix,
         }
     }
@@ -475,6 +484,42 @@ mod tests {
         let round: WorldModelConfig =
             serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
         assert_eq!(round, cfg);
+    }
+
+    /// Checkpoints from before the renames to the TOML names (issue 35) hold the old keys in
+    /// their `meta.json`; every value must still arrive, none fall back to its default.
+    #[test]
+    fn old_field_names_still_load() {
+        let cfg = WorldModelConfig {
+            object_hidden: 64,
+            object_embed: 32,
+            object_categoricals: 8,
+            object_classes: 4,
+            visual_channels: 16,
+            visual_categoricals: 12,
+            visual_classes: 6,
+            learning_rate: 3e-4,
+            adam_epsilon: 1e-6,
+            ..WorldModelConfig::default()
+        };
+        let mut json = serde_json::to_value(&cfg).unwrap();
+        let fields = json.as_object_mut().unwrap();
+        for (new, old) in [
+            ("object_hidden", "obj_hidden"),
+            ("object_embed", "obj_embed"),
+            ("object_categoricals", "obj_categoricals"),
+            ("object_classes", "obj_classes"),
+            ("visual_channels", "vis_stem_channels"),
+            ("visual_categoricals", "vis_categoricals"),
+            ("visual_classes", "vis_classes"),
+            ("learning_rate", "lr"),
+            ("adam_epsilon", "adam_eps"),
+        ] {
+            let value = fields.remove(new).unwrap();
+            fields.insert(old.to_string(), value);
+        }
+        let old: WorldModelConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(old, cfg);
     }
 
     #[test]

@@ -6,9 +6,9 @@ use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
+use super::kernels::linear::linear;
 use super::latent::unimix_log_probs;
 use super::layers::{Activation, FeedForward, Mlp};
-use super::linear::linear;
 use super::transformer::{AttentionBlock, AttentionBlockConfig};
 
 /// Sizes of the per-object prior head.

@@ -9,8 +9,8 @@
 //! same uniform draw, rows in parallel, and writes its one-hot row. Other backends and dtypes
 //! run burn's ops.
 
-use super::activation::{log_softmax, unimix_log_softmax};
-use super::conv::{f32_data, on_flex_f32};
+use super::kernels::activation::{log_softmax, unimix_log_softmax};
+use super::kernels::flex::{f32_data, on_flex_f32};
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;

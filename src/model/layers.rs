@@ -5,15 +5,15 @@ use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, Linea
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use super::activation::silu;
-use super::layer_norm::{layer_norm, layer_norm_silu};
-use super::linear::linear;
+use super::kernels::activation::silu;
+use super::kernels::layer_norm::{layer_norm, layer_norm_silu};
+use super::kernels::linear::linear;
 
 /// LayerNorm epsilon of the reference's attention and feed-forward blocks.
 pub const BLOCK_NORM_EPS: f64 = 1e-6;
 
 /// LayerNorm epsilon everywhere else (torch's and burn's default). burn keeps a module's
-/// epsilon private, and the fused kernels of [`layer_norm`](super::layer_norm) need it, so every
+/// epsilon private, and the fused kernels of [`layer_norm`](super::kernels::layer_norm) need it, so every
 /// layer norm is built from one of these two constants.
 pub const NORM_EPS: f64 = 1e-5;
 

@@ -1,7 +1,7 @@
 //! Scalar transforms and losses: symlog/symexp, the symlog two-hot reward distribution, binary
 //! cross-entropy with logits.
 
-use super::activation::{log_softmax, softmax};
+use super::kernels::activation::{log_softmax, softmax};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor};
 

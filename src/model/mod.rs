@@ -2,6 +2,19 @@
 //! with a key/value cache for imagination, dynamics/reward/termination heads, the losses and the
 //! world-model update.
 //!
+//! The files, by role:
+//! - configuration: [`config`] (every size and hyperparameter, the module selection and the
+//!   backbone), [`error`];
+//! - encoders and decoders: [`object_vae`] (the object MLP VAE), [`visual_vae`] (the CNN VAE),
+//!   [`latent`] (categorical latents: unimix, straight-through samples, KL terms);
+//! - the sequence model: [`stems`] (latent + action tokens), [`transformer`] (spatial and
+//!   temporal attention blocks, the key/value cache), [`heads`] (dynamics, reward and
+//!   termination), [`layers`] (the MLP and feed-forward building blocks);
+//! - training: [`losses`], [`world_model`] (the model: encode, observe, losses, imagination
+//!   steps), [`optim`] (the world-model update: Adam with global-norm clipping), [`param_ids`];
+//! - [`kernels`]: the CPU kernels the layers above call (convolutions, linear, the
+//!   normalisations, activations, Adam's update, cached attention), apart from the method.
+//!
 //! One code path serves the three module configurations of the paper (objects only, visual only
 //! = STORM, both = OC-STORM); see [`ModuleSelection`]. Visual only runs STORM's own backbone by
 //! default, as the reference does, or OC-STORM's with one token; see [`Backbone`].
@@ -25,24 +38,16 @@
 //! }
 //! ```
 
-pub mod activation;
-pub mod adam;
-pub mod bench;
 pub mod config;
-pub mod conv;
-pub mod decode_attention;
 pub mod error;
 pub mod heads;
+pub mod kernels;
 pub mod latent;
-pub mod layer_norm;
 pub mod layers;
-pub mod linear;
 pub mod losses;
-pub mod norm_act;
 pub mod object_vae;
 pub mod optim;
 pub mod param_ids;
-mod simd;
 pub mod stems;
 pub mod transformer;
 pub mod visual_vae;

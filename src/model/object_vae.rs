@@ -5,9 +5,9 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
+use super::kernels::linear::linear;
 use super::latent::unimix_log_probs;
 use super::layers::{FeedForward, Mlp};
-use super::linear::linear;
 
 /// Sizes of the object VAE.
 #[derive(Debug, Clone, PartialEq)]

@@ -182,8 +182,8 @@ impl WorldModelOptimizer {
     pub fn new(cfg: &WorldModelConfig) -> Self {
         Self {
             inner: ClippedAdam::new(
-                cfg.lr,
-                cfg.adam_eps,
+                cfg.learning_rate,
+                cfg.adam_epsilon,
                 cfg.adam_beta1,
                 cfg.adam_beta2,
                 cfg.grad_clip,
@@ -266,7 +266,7 @@ pub struct ClippedAdam {
 impl ClippedAdam {
     pub fn new(lr: f64, eps: f32, beta1: f32, beta2: f32, max_grad_norm: f32) -> Self {
         Self {
-            optim: super::adam::FusedAdam::module_optimizer(beta1, beta2, eps),
+            optim: super::kernels::adam::FusedAdam::module_optimizer(beta1, beta2, eps),
             lr,
             max_grad_norm,
         }
@@ -438,7 +438,7 @@ mod tests {
         // A larger learning rate than the paper's 1e-4, so that 200 steps of a tiny model show
         // clear progress.
         let cfg = crate::model::WorldModelConfig {
-            lr: 1e-3,
+            learning_rate: 1e-3,
             ..tiny_config(ModuleSelection::Both)
         };
         let batch = bouncing_dataset(6, cfg.max_seq_len, &cfg, &device);

@@ -4,9 +4,9 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
-use super::layer_norm::layer_norm;
+use super::kernels::layer_norm::layer_norm;
+use super::kernels::linear::linear;
 use super::layers::{Activation, NORM_EPS, layer_norm_act};
-use super::linear::linear;
 
 /// Sizes of one token stem.
 #[derive(Debug, Clone, PartialEq)]

@@ -15,11 +15,11 @@ use burn::nn::{
 };
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::activation::softmax;
-use super::decode_attention::decode_attention;
-use super::layer_norm::layer_norm;
+use super::kernels::activation::softmax;
+use super::kernels::decode_attention::decode_attention;
+use super::kernels::layer_norm::layer_norm;
+use super::kernels::linear::{linear, linear_columns};
 use super::layers::{BLOCK_NORM_EPS, FeedForward};
-use super::linear::{linear, linear_columns};
 
 /// Added to attention scores of masked positions; far below any real score, yet finite so that
 /// a fully masked row could never turn into NaN.

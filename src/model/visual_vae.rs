@@ -7,9 +7,9 @@ use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d
 use burn::tensor::{Device, Tensor};
 
 use super::error::ModelError;
+use super::kernels::linear::linear;
+use super::kernels::norm_act::batch_norm_silu;
 use super::latent::unimix_log_probs;
-use super::linear::linear;
-use super::norm_act::batch_norm_silu;
 
 /// Sizes of the visual VAE.
 #[derive(Debug, Clone, PartialEq)]
@@ -171,7 +171,7 @@ impl VisualVae {
         );
         let mut x = frames.reshape([b * t, c, h, w]);
         for (conv, norm) in self.encoder_convs.iter().zip(&self.encoder_norms) {
-            x = super::conv::conv2d_batch_norm_silu(conv, norm, x);
+            x = super::kernels::conv::conv2d_batch_norm_silu(conv, norm, x);
         }
         let flat = self.last_channels * self.final_width * self.final_width;
         let logits = linear(&self.posterior_logits, x.reshape([b * t, flat]));
@@ -192,10 +192,16 @@ impl VisualVae {
         let x = linear(&self.decoder_in, latents).reshape([b * t, self.last_channels, fw, fw]);
         let mut x = batch_norm_silu(&self.decoder_in_norm, x);
         for (conv, norm) in self.decoder_convs.iter().zip(&self.decoder_norms) {
-            x = batch_norm_silu(norm, super::conv::conv_transpose2d(conv, x));
+            x = batch_norm_silu(norm, super::kernels::conv::conv_transpose2d(conv, x));
         }
         let s = self.image_size;
-        super::conv::conv_transpose2d(&self.decoder_out, x).reshape([b, t, self.channels, s, s])
+        super::kernels::conv::conv_transpose2d(&self.decoder_out, x).reshape([
+            b,
+            t,
+            self.channels,
+            s,
+            s,
+        ])
     }
 }
 

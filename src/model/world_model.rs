@@ -68,9 +68,9 @@ pub struct WorldModelBatch {
 /// Latent samples, flattened per token; each part present exactly when its module is on.
 #[derive(Debug, Clone)]
 pub struct Latents {
-    /// `[batch, time, objects, obj_categoricals * obj_classes]`
+    /// `[batch, time, objects, object_categoricals * object_classes]`
     pub objects: Option<Tensor<4>>,
-    /// `[batch, time, vis_categoricals * vis_classes]`
+    /// `[batch, time, visual_categoricals * visual_classes]`
     pub visual: Option<Tensor<3>>,
 }
 
@@ -111,9 +111,9 @@ impl Latents {
 /// Posterior distributions (log-probabilities) of the observed steps and their samples.
 #[derive(Debug, Clone)]
 pub struct Posterior {
-    /// `[batch, time, objects, obj_categoricals, obj_classes]`
+    /// `[batch, time, objects, object_categoricals, object_classes]`
     pub objects: Option<Tensor<5>>,
-    /// `[batch, time, vis_categoricals, vis_classes]`
+    /// `[batch, time, visual_categoricals, visual_classes]`
     pub visual: Option<Tensor<4>>,
     /// Straight-through samples.
     pub samples: Latents,
@@ -122,9 +122,9 @@ pub struct Posterior {
 /// Prior distributions (log-probabilities) over the next step's latents.
 #[derive(Debug, Clone)]
 pub struct Priors {
-    /// `[batch, time, objects, obj_categoricals, obj_classes]`
+    /// `[batch, time, objects, object_categoricals, object_classes]`
     pub objects: Option<Tensor<5>>,
-    /// `[batch, time, vis_categoricals, vis_classes]`
+    /// `[batch, time, visual_categoricals, visual_classes]`
     pub visual: Option<Tensor<4>>,
 }
 
@@ -868,16 +868,16 @@ pub(crate) mod tests {
             num_objects: 2,
             obj_dim: 6,
             num_actions: 3,
-            obj_hidden: 16,
-            obj_embed: 8,
-            obj_categoricals: 4,
-            obj_classes: 4,
+            object_hidden: 16,
+            object_embed: 8,
+            object_categoricals: 4,
+            object_classes: 4,
             image_size: 16,
             image_channels: 3,
-            vis_stem_channels: 4,
+            visual_channels: 4,
             vis_final_width: 4,
-            vis_categoricals: 4,
-            vis_classes: 5,
+            visual_categoricals: 4,
+            visual_classes: 5,
             d_model: 16,
             num_layers: 2,
             num_heads: 2,

@@ -30,8 +30,10 @@
 //! then a place code of the centre: `place_bins` anchors for x, then for y (see [`place_code`]).
 
 use super::annotation::AnnotationSet;
+use super::bounding_box::BoundingBox;
+use super::extractor::{ExtractError, ObjectExtractor, ObjectFrame};
+use super::rules::ColorRule;
 use super::segment::{Component, Run, Segmenter};
-use super::{BoundingBox, ExtractError, ObjectExtractor, ObjectFrame};
 use crate::env::Frame;
 use std::collections::HashMap;
 
@@ -130,151 +132,24 @@ impl BuiltinExtractor {
         }
         let (width, height) = set.resolution();
         let rules = set.meta.rules_in_order();
-        let mut models = Vec::with_capacity(k);
         let mut segmenter = Segmenter::default();
-        for (i, name) in set.names().iter().enumerate() {
-            let id = (i + 1) as u8;
-            let rule = rules[i];
-            let mut palette = learn_palette(set, id, config);
-            // A rule's colours join the palette: the person who wrote it saw the object over
-            // more than the annotated frames (colour cycles, damage flashes).
-            for c in rule.map(|r| r.colors.as_slice()).unwrap_or_default() {
-                if !palette.contains(c) {
-                    palette.push(*c);
-                }
-            }
-            let region = rule
-                .and_then(|r| r.region)
-                .map(|[x0, y0, x1, y1]| BoundingBox {
-                    x0: x0.min(width),
-                    y0: y0.min(height),
-                    x1: x1.min(width),
-                    y1: y1.min(height),
-                })
-                .unwrap_or(BoundingBox {
-                    x0: 0,
-                    y0: 0,
-                    x1: width,
-                    y1: height,
-                });
-            let gap = rule.map(|r| r.gap).unwrap_or(config.gap);
-            let mut model = ObjectModel {
-                name: name.clone(),
-                palette,
-                region,
-                gap,
-                min_area: usize::MAX,
-                max_area: 0,
-                max_w: 0,
-                max_h: 0,
-                home: (0.0, 0.0),
-            };
-            let (mut sx, mut sy, mut n) = (0.0f32, 0.0f32, 0usize);
-            let mut runs = Vec::new();
-            let mut comps = Vec::new();
-            for f in &set.frames {
-                palette_runs(&f.frame, &model, &mut runs);
-                segmenter.components(&runs, model.gap, &mut comps);
-                // The object's body in this frame: its largest component lying mostly inside
-                // its mask.
-                let body = comps
-                    .iter()
-                    .filter(|c| {
-                        let inside: usize = c
-                            .runs
-                            .iter()
-                            .map(|&r| {
-                                let r = runs[r];
-                                (r.x0..r.x1).filter(|&x| f.mask.get(x, r.y) == id).count()
-                            })
-                            .sum();
-                        2 * inside >= c.area
-                    })
-                    .max_by_key(|c| c.area);
-                if let Some(c) = body {
-                    model.min_area = model.min_area.min(c.area);
-                    model.max_area = model.max_area.max(c.area);
-                    model.max_w = model.max_w.max(c.bbox.x1 - c.bbox.x0);
-                    model.max_h = model.max_h.max(c.bbox.y1 - c.bbox.y0);
-                    let (cx, cy) = c.centroid();
-                    sx += cx;
-                    sy += cy;
-                    n += 1;
-                }
-            }
-            if n == 0 {
-                // The palette never forms a component inside the masks (a mask drawn loosely
-                // over a different colour): fall back to the masks' own extent.
-                for f in &set.frames {
-                    let count = f.mask.count(id);
-                    if count > 0 {
-                        model.min_area = model.min_area.min(count);
-                        model.max_area = model.max_area.max(count);
-                    }
-                }
-                model.max_w = width;
-                model.max_h = height;
-                model.home = (width as f32 / 2.0, height as f32 / 2.0);
-            } else {
-                model.home = (sx / n as f32, sy / n as f32);
-            }
-            let slack = config.size_slack;
-            model.min_area = ((model.min_area as f64 * (1.0 - slack)).floor() as usize).max(1);
-            model.max_area = (model.max_area as f64 * (1.0 + slack)).ceil() as usize + 4;
-            model.max_w = (model.max_w as f64 * (1.0 + slack)).ceil() as usize + 2;
-            model.max_h = (model.max_h as f64 * (1.0 + slack)).ceil() as usize + 2;
-            if let Some(r) = rule {
-                model.min_area = model.min_area.min(r.min_area.max(1));
-                if let Some(m) = r.max_area {
-                    model.max_area = model.max_area.max(m);
-                }
-                // The rule bounds only the area, so its extremes may take any shape.
-                let side = r
-                    .max_area
-                    .map_or(0, |m| (m as f64).sqrt().ceil() as usize * 2);
-                model.max_w = model.max_w.max(side);
-                model.max_h = model.max_h.max(side);
-            }
-            models.push(model);
-        }
-
-        let mut table = vec![0u32; 1 << 24];
-        let mut col_allow = vec![0u32; width];
-        let mut row_allow = vec![0u32; height];
-        for (i, m) in models.iter().enumerate() {
-            for c in &m.palette {
-                table[color_key(*c)] |= 1 << i;
-            }
-            for v in &mut col_allow[m.region.x0..m.region.x1] {
-                *v |= 1 << i;
-            }
-            for v in &mut row_allow[m.region.y0..m.region.y1] {
-                *v |= 1 << i;
-            }
-        }
-        let shares = (0..k)
-            .map(|i| {
-                (0..k)
-                    .filter(|&j| {
-                        j != i
-                            && models[i]
-                                .palette
-                                .iter()
-                                .any(|c| models[j].palette.contains(c))
-                    })
-                    .fold(0u32, |acc, j| acc | 1 << j)
-            })
+        let models: Vec<ObjectModel> = set
+            .names()
+            .iter()
+            .enumerate()
+            .map(|(i, name)| learn_model(set, i, name, rules[i], config, &mut segmenter))
             .collect();
+        let (table, col_allow, row_allow) = lookup_tables(&models, width, height);
         Ok(Self {
             config: config.clone(),
             names: set.names().to_vec(),
+            shares: shared_palettes(&models),
             models,
             width,
             height,
             table,
             col_allow,
             row_allow,
-            shares,
             tracks: vec![Track::default(); k],
             segmenter,
             runs: vec![Vec::new(); k],
@@ -443,6 +318,174 @@ fn palette_runs(frame: &Frame, model: &ObjectModel, out: &mut Vec<Run>) {
             }
         }
     }
+}
+
+/// What the extractor learns about object `i` (id `i + 1`) from the annotated frames and its
+/// rule.
+fn learn_model(
+    set: &AnnotationSet,
+    i: usize,
+    name: &str,
+    rule: Option<&ColorRule>,
+    config: &BuiltinConfig,
+    segmenter: &mut Segmenter,
+) -> ObjectModel {
+    let id = (i + 1) as u8;
+    let (width, height) = set.resolution();
+    let mut palette = learn_palette(set, id, config);
+    // A rule's colours join the palette: the person who wrote it saw the object over
+    // more than the annotated frames (colour cycles, damage flashes).
+    for c in rule.map(|r| r.colors.as_slice()).unwrap_or_default() {
+        if !palette.contains(c) {
+            palette.push(*c);
+        }
+    }
+    let region = rule
+        .and_then(|r| r.region)
+        .map(|[x0, y0, x1, y1]| BoundingBox {
+            x0: x0.min(width),
+            y0: y0.min(height),
+            x1: x1.min(width),
+            y1: y1.min(height),
+        })
+        .unwrap_or(BoundingBox {
+            x0: 0,
+            y0: 0,
+            x1: width,
+            y1: height,
+        });
+    let gap = rule.map(|r| r.gap).unwrap_or(config.gap);
+    let mut model = ObjectModel {
+        name: name.to_string(),
+        palette,
+        region,
+        gap,
+        min_area: usize::MAX,
+        max_area: 0,
+        max_w: 0,
+        max_h: 0,
+        home: (0.0, 0.0),
+    };
+    measure_bodies(set, id, &mut model, segmenter);
+    widen_sizes(&mut model, rule, config.size_slack);
+    model
+}
+
+/// Sets `model`'s size range (not yet widened) and home from the object's body in each
+/// annotated frame.
+fn measure_bodies(set: &AnnotationSet, id: u8, model: &mut ObjectModel, segmenter: &mut Segmenter) {
+    let (width, height) = set.resolution();
+    let (mut sx, mut sy, mut n) = (0.0f32, 0.0f32, 0usize);
+    let mut runs = Vec::new();
+    let mut comps = Vec::new();
+    for f in &set.frames {
+        palette_runs(&f.frame, model, &mut runs);
+        segmenter.components(&runs, model.gap, &mut comps);
+        // The object's body in this frame: its largest component lying mostly inside
+        // its mask.
+        let body = comps
+            .iter()
+            .filter(|c| {
+                let inside: usize = c
+                    .runs
+                    .iter()
+                    .map(|&r| {
+                        let r = runs[r];
+                        (r.x0..r.x1).filter(|&x| f.mask.get(x, r.y) == id).count()
+                    })
+                    .sum();
+                2 * inside >= c.area
+            })
+            .max_by_key(|c| c.area);
+        if let Some(c) = body {
+            model.min_area = model.min_area.min(c.area);
+            model.max_area = model.max_area.max(c.area);
+            model.max_w = model.max_w.max(c.bbox.x1 - c.bbox.x0);
+            model.max_h = model.max_h.max(c.bbox.y1 - c.bbox.y0);
+            let (cx, cy) = c.centroid();
+            sx += cx;
+            sy += cy;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        // The palette never forms a component inside the masks (a mask drawn loosely
+        // over a different colour): fall back to the masks' own extent.
+        for f in &set.frames {
+            let count = f.mask.count(id);
+            if count > 0 {
+                model.min_area = model.min_area.min(count);
+                model.max_area = model.max_area.max(count);
+            }
+        }
+        model.max_w = width;
+        model.max_h = height;
+        model.home = (width as f32 / 2.0, height as f32 / 2.0);
+    } else {
+        model.home = (sx / n as f32, sy / n as f32);
+    }
+}
+
+/// Widens the measured size range by `slack` and by the rule's own bounds.
+fn widen_sizes(model: &mut ObjectModel, rule: Option<&ColorRule>, slack: f64) {
+    model.min_area = ((model.min_area as f64 * (1.0 - slack)).floor() as usize).max(1);
+    model.max_area = (model.max_area as f64 * (1.0 + slack)).ceil() as usize + 4;
+    model.max_w = (model.max_w as f64 * (1.0 + slack)).ceil() as usize + 2;
+    model.max_h = (model.max_h as f64 * (1.0 + slack)).ceil() as usize + 2;
+    if let Some(r) = rule {
+        model.min_area = model.min_area.min(r.min_area.max(1));
+        if let Some(m) = r.max_area {
+            model.max_area = model.max_area.max(m);
+        }
+        // The rule bounds only the area, so its extremes may take any shape.
+        let side = r
+            .max_area
+            .map_or(0, |m| (m as f64).sqrt().ceil() as usize * 2);
+        model.max_w = model.max_w.max(side);
+        model.max_h = model.max_h.max(side);
+    }
+}
+
+/// The colour → objects table and the column and row masks of the objects' regions (see
+/// [`BuiltinExtractor`]'s fields).
+fn lookup_tables(
+    models: &[ObjectModel],
+    width: usize,
+    height: usize,
+) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
+    let mut table = vec![0u32; 1 << 24];
+    let mut col_allow = vec![0u32; width];
+    let mut row_allow = vec![0u32; height];
+    for (i, m) in models.iter().enumerate() {
+        for c in &m.palette {
+            table[color_key(*c)] |= 1 << i;
+        }
+        for v in &mut col_allow[m.region.x0..m.region.x1] {
+            *v |= 1 << i;
+        }
+        for v in &mut row_allow[m.region.y0..m.region.y1] {
+            *v |= 1 << i;
+        }
+    }
+    (table, col_allow, row_allow)
+}
+
+/// Per object, bit `j` set when it shares a palette colour with object `j`.
+fn shared_palettes(models: &[ObjectModel]) -> Vec<u32> {
+    let k = models.len();
+    (0..k)
+        .map(|i| {
+            (0..k)
+                .filter(|&j| {
+                    j != i
+                        && models[i]
+                            .palette
+                            .iter()
+                            .any(|c| models[j].palette.contains(c))
+                })
+                .fold(0u32, |acc, j| acc | 1 << j)
+        })
+        .collect()
 }
 
 fn learn_palette(set: &AnnotationSet, id: u8, config: &BuiltinConfig) -> Vec<[u8; 3]> {

@@ -17,8 +17,8 @@
 //! leaving the GPU).
 
 use super::annotation::AnnotationSet;
+use super::extractor::{ExtractError, ObjectExtractor, ObjectFrame};
 use super::onnx::{self, Backend, Dim, Graph, Manifest, OnnxError, Place, Preprocess, f32_port};
-use super::{ExtractError, ObjectExtractor, ObjectFrame};
 use crate::config::OnnxSection;
 use crate::env::Frame;
 use ort::value::Tensor;
@@ -162,40 +162,25 @@ fn softmax_classes(x: &mut [f32], c: usize, n: usize) {
     }
 }
 
-impl CutieExtractor {
-    pub fn new(
-        set: &AnnotationSet,
-        model_dir: &Path,
+/// Cutie's four graphs, loaded and checked against the manifest's sizes.
+struct CutieGraphs {
+    encode_image: Graph,
+    encode_mask: Graph,
+    readout: Graph,
+    decode: Graph,
+}
+
+impl CutieGraphs {
+    /// Loads the graphs for `k` objects at the manifest's resolution.
+    fn load(
+        backend: &mut Backend,
         section: &OnnxSection,
+        manifest: &Manifest,
+        model_dir: &Path,
+        dims: &CutieDims,
+        k: usize,
     ) -> Result<Self, OnnxError> {
-        let manifest = Manifest::load(model_dir, "cutie")?;
-        let dims: CutieDims = manifest.block(model_dir, "dims")?;
-        let inference: CutieInference = manifest.block(model_dir, "inference")?;
-        let mpath = model_dir.join("manifest.json");
-        let bad = |message: String| OnnxError::Manifest {
-            path: mpath.clone(),
-            message,
-        };
         let [rh, rw] = manifest.resolution;
-        if dims.stride == 0 || rh % dims.stride != 0 || rw % dims.stride != 0 {
-            return Err(bad(format!(
-                "resolution {rh}x{rw} is not a multiple of the stride {}",
-                dims.stride
-            )));
-        }
-        if dims.feature_queries * dims.embed != manifest.feature_dim
-            || dims.feature_queries > dims.queries
-        {
-            return Err(bad(format!(
-                "feature_dim {} is not dims.feature_queries {} x dims.embed {} (with feature_queries <= queries {})",
-                manifest.feature_dim, dims.feature_queries, dims.embed, dims.queries
-            )));
-        }
-        if inference.mem_every == 0 {
-            return Err(bad("inference.mem_every must be at least 1".into()));
-        }
-        let k = set.names().len();
-        let mut backend = Backend::new(section)?;
         let (h, w) = (rh / dims.stride, rw / dims.stride);
         let (ck, cv, cs, cp, c, q) = (
             dims.key,
@@ -217,15 +202,7 @@ impl CutieExtractor {
         let sel = f32_port("selection", &[Is(1), Is(ck), Is(h), Is(w)]);
         let readout_port = f32_port("readout", &[Is(k), Is(c), Is(h), Is(w)]);
         let mut load = |name, inputs: &[onnx::Port], outputs: &[onnx::Port]| {
-            Graph::load(
-                &mut backend,
-                section,
-                &manifest,
-                model_dir,
-                name,
-                inputs,
-                outputs,
-            )
+            Graph::load(backend, section, manifest, model_dir, name, inputs, outputs)
         };
         let encode_image = load(
             "encode_image",
@@ -278,6 +255,64 @@ impl CutieExtractor {
             &[f8, f4, readout_port, sens],
             &[f32_port("logits", &[Is(k), Is(4 * h), Is(4 * w)]), sens_out],
         )?;
+        Ok(Self {
+            encode_image,
+            encode_mask,
+            readout,
+            decode,
+        })
+    }
+}
+
+/// Checks the manifest's sizes and schedule against what the host needs.
+fn check_manifest(
+    manifest: &Manifest,
+    dims: &CutieDims,
+    inference: &CutieInference,
+    model_dir: &Path,
+) -> Result<(), OnnxError> {
+    let mpath = model_dir.join("manifest.json");
+    let bad = |message: String| OnnxError::Manifest {
+        path: mpath.clone(),
+        message,
+    };
+    let [rh, rw] = manifest.resolution;
+    if dims.stride == 0 || rh % dims.stride != 0 || rw % dims.stride != 0 {
+        return Err(bad(format!(
+            "resolution {rh}x{rw} is not a multiple of the stride {}",
+            dims.stride
+        )));
+    }
+    if dims.feature_queries * dims.embed != manifest.feature_dim
+        || dims.feature_queries > dims.queries
+    {
+        return Err(bad(format!(
+            "feature_dim {} is not dims.feature_queries {} x dims.embed {} (with feature_queries <= queries {})",
+            manifest.feature_dim, dims.feature_queries, dims.embed, dims.queries
+        )));
+    }
+    if inference.mem_every == 0 {
+        return Err(bad("inference.mem_every must be at least 1".into()));
+    }
+    Ok(())
+}
+
+impl CutieExtractor {
+    pub fn new(
+        set: &AnnotationSet,
+        model_dir: &Path,
+        section: &OnnxSection,
+    ) -> Result<Self, OnnxError> {
+        let manifest = Manifest::load(model_dir, "cutie")?;
+        let dims: CutieDims = manifest.block(model_dir, "dims")?;
+        let inference: CutieInference = manifest.block(model_dir, "inference")?;
+        check_manifest(&manifest, &dims, &inference, model_dir)?;
+        let [rh, rw] = manifest.resolution;
+        let k = set.names().len();
+        let mut backend = Backend::new(section)?;
+        let (h, w) = (rh / dims.stride, rw / dims.stride);
+        let (cs, c, q) = (dims.sensory, dims.embed, dims.queries);
+        let graphs = CutieGraphs::load(&mut backend, section, &manifest, model_dir, &dims, k)?;
         let describe = format!(
             "cutie ({}, {} objects, {}x{} input, {} annotation frames, mem every {}, {} working frames, {})",
             model_dir.display(),
@@ -296,10 +331,10 @@ impl CutieExtractor {
             feature_dim: manifest.feature_dim,
             prep: Preprocess::new(&manifest),
             grid: (h, w),
-            encode_image,
-            encode_mask,
-            readout,
-            decode,
+            encode_image: graphs.encode_image,
+            encode_mask: graphs.encode_mask,
+            readout: graphs.readout,
+            decode: graphs.decode,
             permanent: Vec::new(),
             working: VecDeque::new(),
             bank_stale: true,
@@ -397,7 +432,7 @@ impl CutieExtractor {
     }
 
     /// One annotation frame: a permanent memory frame with a given mask.
-    fn prompt(&mut self, frame: &Frame, mask: &super::Mask) -> Result<(), OnnxError> {
+    fn prompt(&mut self, frame: &Frame, mask: &super::annotation::Mask) -> Result<(), OnnxError> {
         self.t += 1;
         let k = self.k();
         let [rh, rw] = self.prep.resolution;

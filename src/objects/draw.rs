@@ -2,7 +2,8 @@
 //! built-in 3x5 pixel font (so no font file ships with the binary).
 
 use super::annotation::{Mask, palette_color};
-use super::{BoundingBox, ObjectFrame};
+use super::bounding_box::BoundingBox;
+use super::extractor::ObjectFrame;
 use crate::env::Frame;
 
 /// `frame` enlarged `s` times (nearest neighbour).
@@ -221,7 +222,7 @@ pub fn tracking_overlay(frame: &Frame, objects: &ObjectFrame, names: &[String]) 
 
 /// Blends each object pixel of `mask` (at the frame's resolution) with its object's colour in
 /// an image scaled by `s`.
-fn tint(out: &mut Frame, mask: &super::Mask, s: usize) {
+fn tint(out: &mut Frame, mask: &Mask, s: usize) {
     for y in 0..out.height {
         for x in 0..out.width {
             let (mx, my) = (x / s, y / s);

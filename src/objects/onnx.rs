@@ -13,6 +13,7 @@
 //! reader is: [`Place::Device`] for those that only feed another graph (on CUDA they never leave
 //! the GPU), [`Place::Host`] for those the host reads.
 
+use super::annotation::Mask;
 use crate::config::{OnnxProvider, OnnxSection};
 use crate::env::Frame;
 use ort::environment::Environment;
@@ -820,7 +821,7 @@ impl Preprocess {
     }
 
     /// One-hot object masks `[K, H, W]` (padded) from an id mask of any size (nearest).
-    pub fn masks(&self, mask: &crate::objects::Mask, k: usize) -> Vec<f32> {
+    pub fn masks(&self, mask: &Mask, k: usize) -> Vec<f32> {
         let [rh, rw] = self.resolution;
         let [fh, fw] = self.frame;
         let (top, left) = self.pad;
@@ -846,11 +847,11 @@ impl Preprocess {
         num_classes: usize,
         width: usize,
         height: usize,
-    ) -> crate::objects::Mask {
+    ) -> Mask {
         let [rh, rw] = self.resolution;
         let [fh, fw] = self.frame;
         let (top, left) = self.pad;
-        let mut mask = crate::objects::Mask::new(width, height);
+        let mut mask = Mask::new(width, height);
         for y in 0..height {
             let my = nearest_index(y, height, fh) + top;
             for x in 0..width {

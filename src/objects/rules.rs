@@ -3,8 +3,8 @@
 //! components and keeps the plausible ones. Atari frames use a small exact palette, so exact
 //! colours (tolerance 0) are the norm.
 
+use super::bounding_box::BoundingBox;
 use super::segment::{Component, Run, Segmenter};
-use super::{BoundingBox, Mask};
 use crate::env::Frame;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -168,26 +168,6 @@ impl RuleMatch {
     pub fn area(&self) -> usize {
         self.components.iter().map(|c| c.area).sum()
     }
-}
-
-/// A mask for `frame` from per-object rules (`rules[k]` for object id `k + 1`); objects without
-/// a rule stay out. A pixel two rules claim goes to the lower id.
-pub fn propose_mask(frame: &Frame, rules: &[Option<&ColorRule>]) -> Mask {
-    let mut mask = Mask::new(frame.width, frame.height);
-    for (k, rule) in rules.iter().enumerate() {
-        let Some(found) = rule.and_then(|r| r.find(frame)) else {
-            continue;
-        };
-        for run in &found.runs {
-            for x in run.x0..run.x1 {
-                let v = &mut mask.data[run.y * frame.width + x];
-                if *v == 0 {
-                    *v = (k + 1) as u8;
-                }
-            }
-        }
-    }
-    mask
 }
 
 /// One colour's statistics over some frames: the raw material for writing rules.

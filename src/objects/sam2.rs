@@ -15,10 +15,10 @@
 //! without leaving the GPU).
 
 use super::annotation::AnnotationSet;
+use super::extractor::{ExtractError, ObjectExtractor, ObjectFrame};
 use super::onnx::{
     self, Backend, Dim, Graph, Manifest, OnnxError, Place, Preprocess, f32_port, i64_port,
 };
-use super::{ExtractError, ObjectExtractor, ObjectFrame};
 use crate::config::OnnxSection;
 use crate::env::Frame;
 use ort::value::Tensor;
@@ -270,7 +270,7 @@ impl Sam2Extractor {
     }
 
     /// One annotation frame: a conditioning frame with given masks.
-    fn prompt(&mut self, frame: &Frame, mask: &super::Mask) -> Result<(), OnnxError> {
+    fn prompt(&mut self, frame: &Frame, mask: &super::annotation::Mask) -> Result<(), OnnxError> {
         let (s, k) = (self.side, self.k());
         let feats = self.encode(frame)?;
         let masks = self.prep.masks(mask, k);

@@ -2,7 +2,7 @@
 //! often drawn with holes and one-pixel gaps (striped boxers, dotted enemies), so pixels closer
 //! than `gap` count as touching.
 
-use super::BoundingBox;
+use super::bounding_box::BoundingBox;
 
 /// A horizontal run of selected pixels, `x1` exclusive.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,7 +1,7 @@
 //! The sheets, drawn by plotters into an RGB buffer and written as PNG by `image` (plotters'
 //! own encoder would bring a second `image` version).
 
-use super::{Curve, Overlays, PlotError, Series};
+use super::data::{Curve, Overlays, PlotError, Series, histogram_bins};
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
@@ -242,7 +242,7 @@ pub fn return_histogram(
     title: &str,
     path: &Path,
 ) -> Result<(u32, u32), PlotError> {
-    let bins = super::histogram_bins(returns);
+    let bins = histogram_bins(returns);
     let n = returns.len().max(1) as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();

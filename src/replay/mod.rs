@@ -120,7 +120,7 @@ pub struct Batch {
     pub actions: Vec<i64>,
     /// `[B, T]`.
     pub rewards: Vec<f32>,
-    /// `[B, T]`, 1 where the step terminated or lost a life (SPEC.md section 1).
+    /// `[B, T]`, 1 where the step terminated or lost a life (docs/method.md section 1).
     pub terminations: Vec<f32>,
 }
 

@@ -432,6 +432,18 @@ pub fn load_meta(ckpt: &Path) -> Result<Meta, CheckpointError> {
     Ok(meta)
 }
 
+/// The config a checkpoint's `meta` records, parsed again with `overrides` (its errors name the
+/// checkpoint's `meta.json`). Parsed, not compared as text: a run recorded before a config key
+/// existed reads with that key's default.
+pub fn recorded_config(
+    ckpt: &Path,
+    meta: &Meta,
+    overrides: &[String],
+) -> Result<crate::config::Config, crate::config::ConfigError> {
+    let source = ckpt.join("meta.json").display().to_string();
+    crate::config::parse(&source, &meta.config, overrides)
+}
+
 /// The world model's weights in a checkpoint directory.
 pub const WORLD_MODEL_FILE: &str = "world_model.safetensors";
 /// The agent's weights (actor, critic, slow critic) in a checkpoint directory.

@@ -12,7 +12,7 @@
 //! an extractor that does not save its memory (Cutie's and SAM2's banks) makes the session
 //! *unresumable*: the reason is recorded and a resumed run starts a new episode, as before.
 
-use super::{Actor, Remembered};
+use super::acting::{ActingHistory, Remembered};
 use crate::env::Frame;
 use crate::model::{Latents, Observation, RewardProbe};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -165,7 +165,7 @@ impl Session {
         env: Result<Vec<u8>, String>,
         extractor: Result<Option<Vec<u8>>, String>,
         episode: &Episode,
-        actor: &Actor,
+        actor: &ActingHistory,
     ) -> Self {
         let mut why = Vec::new();
         let env = env.map_err(|e| why.push(e)).ok().map(Hex);
@@ -302,7 +302,7 @@ mod tests {
         let device = Device::flex();
         let values = vec![0.0f32, 1.0, -0.0, f32::MIN_POSITIVE, 0.1, 3.5];
         let t = Tensor::<3>::from_data(TensorData::new(values.clone(), [1, 1, 6]), &device);
-        let mut actor = Actor::new(4, crate::config::ActingContext::Cached);
+        let mut actor = ActingHistory::new(4, crate::config::ActingContext::Cached);
         actor.history.push_back((
             Remembered::Latents(Latents {
                 objects: None,

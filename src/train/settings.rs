@@ -11,6 +11,8 @@ use crate::replay::ReplayConfig;
 /// extractor emitting `obj_dim`-sized features.
 pub fn world_model_config(c: &Config, space: ActionSpace, obj_dim: usize) -> WorldModelConfig {
     let wm = &c.world_model;
+    // What the TOML does not expose stays the paper's.
+    let paper = WorldModelConfig::default();
     WorldModelConfig {
         modules: wm.modules,
         backbone: wm
@@ -20,16 +22,16 @@ pub fn world_model_config(c: &Config, space: ActionSpace, obj_dim: usize) -> Wor
         obj_dim: obj_dim.max(1),
         num_actions: space.size(),
         multi_binary: matches!(space, ActionSpace::MultiBinary(_)),
-        obj_hidden: wm.object_hidden,
-        obj_embed: wm.object_embed,
-        obj_categoricals: wm.object_categoricals,
-        obj_classes: wm.object_classes,
+        object_hidden: wm.object_hidden,
+        object_embed: wm.object_embed,
+        object_categoricals: wm.object_categoricals,
+        object_classes: wm.object_classes,
         image_size: c.env.image_size as usize,
-        image_channels: 3,
-        vis_stem_channels: wm.visual_channels,
+        image_channels: paper.image_channels,
+        visual_channels: wm.visual_channels,
         vis_final_width: (c.env.image_size as usize) >> wm.visual_stages,
-        vis_categoricals: wm.visual_categoricals,
-        vis_classes: wm.visual_classes,
+        visual_categoricals: wm.visual_categoricals,
+        visual_classes: wm.visual_classes,
         d_model: wm.d_model,
         num_layers: wm.num_layers,
         num_heads: wm.num_heads,
@@ -49,10 +51,10 @@ pub fn world_model_config(c: &Config, space: ActionSpace, obj_dim: usize) -> Wor
             dynamics: wm.dynamics_weight as f32,
             representation: wm.representation_weight as f32,
         },
-        lr: wm.learning_rate,
-        adam_eps: wm.adam_epsilon as f32,
-        adam_beta1: 0.9,
-        adam_beta2: 0.999,
+        learning_rate: wm.learning_rate,
+        adam_epsilon: wm.adam_epsilon as f32,
+        adam_beta1: paper.adam_beta1,
+        adam_beta2: paper.adam_beta2,
         grad_clip: wm.grad_clip as f32,
     }
 }
@@ -74,8 +76,8 @@ pub fn agent_config(c: &Config, feature_dim: usize, space: ActionSpace) -> Agent
         gamma: a.gamma as f32,
         lambda: a.lambda as f32,
         entropy_coef: a.entropy_coef as f32,
-        lr: a.learning_rate,
-        adam_eps: a.adam_epsilon as f32,
+        learning_rate: a.learning_rate,
+        adam_epsilon: a.adam_epsilon as f32,
         grad_clip: a.grad_clip as f32,
         slow_critic_decay: a.slow_critic_decay as f32,
         return_norm_decay: a.return_norm_decay as f32,
@@ -104,5 +106,47 @@ pub fn replay_config(c: &Config, obj_dim: usize) -> ReplayConfig {
         recency_fraction: c.train.recency_fraction,
         recency_base: c.train.recency_base,
         recency_mixture: c.train.recency_mixture,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ModuleSelection;
+
+    /// The TOML defaults and the model's and agent's paper configs are one set of numbers:
+    /// a default config must describe exactly the paper's model and agent, for every module
+    /// selection and both kinds of action space.
+    #[test]
+    fn default_config_is_the_paper_model_and_agent() {
+        let obj_dim = 2048;
+        for modules in [
+            ModuleSelection::Both,
+            ModuleSelection::Objects,
+            ModuleSelection::Visual,
+        ] {
+            for space in [ActionSpace::Discrete(6), ActionSpace::MultiBinary(8)] {
+                let mut c = Config::default();
+                c.world_model.modules = modules;
+                let wm = world_model_config(&c, space, obj_dim);
+                // A default config names no objects; the model still gets one slot.
+                let paper = WorldModelConfig {
+                    multi_binary: matches!(space, ActionSpace::MultiBinary(_)),
+                    ..WorldModelConfig::paper(modules, 1, obj_dim, space.size())
+                };
+                assert_eq!(wm, paper, "{modules:?}, {space:?}");
+
+                let feature_dim = wm.feature_dim();
+                let policy = match space {
+                    ActionSpace::Discrete(n) => PolicyKind::Categorical(n),
+                    ActionSpace::MultiBinary(n) => PolicyKind::MultiBinary(n),
+                };
+                assert_eq!(
+                    agent_config(&c, feature_dim, space),
+                    AgentConfig::paper(feature_dim, policy),
+                    "{modules:?}, {space:?}"
+                );
+            }
+        }
     }
 }

@@ -1,18 +1,19 @@
-//! The parts of [`train`](super::train), which runs them in this order at every env step:
-//! [`Trainer::act_one_step`] (perceive, act, step the environment, store the step, close the
-//! episode at its end), [`Trainer::train_due`] (the train steps the train ratio owes, and their
+//! [`train`], the loop, and the parts it runs in this order at every env step:
+//! [`Trainer::act_and_store`] (perceive, act, step the environment, store the step, close the
+//! episode at its end), [`Trainer::train_due`] (the train steps the train ratio owes: each
+//! updates the world model, imagines and updates the actor-critic, [`super::step`]; then its
 //! `train` metrics line), [`Trainer::checkpoint_if_due`] and [`Trainer::report_progress`];
 //! [`Trainer::start_or_resume`] builds the state and [`Trainer::finish`] writes the final
 //! checkpoint. What the loop decides from plain numbers (how many train steps are owed, when a
 //! metrics line is due, its values, the progress message) is a free function, tested below.
 
+use super::acting::{Choice, Perception, Player, Remembered};
 use super::checkpoint::{self, Meta, Saving};
+use super::resume;
 use super::run_dir::{self, RunDir};
 use super::session::{self, Episode, Session};
-use super::{
-    Actor, Perception, Remembered, StepFailure, TrainOptions, TrainSummary, settings,
-    single_observation, train_step,
-};
+use super::settings;
+use super::step::{StepFailure, train_step};
 use crate::agent::{Agent, AgentConfig, AgentStats};
 use crate::config::{ActingContext, Config};
 use crate::env::{self, ActionSpace, Env};
@@ -28,7 +29,70 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+/// Options of a training run beyond the config.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub device: Device,
+    /// The device as train.log names it (`DeviceChoice::describe`: the wgpu adapter included).
+    pub device_name: String,
+    /// Where the run goes; a new `<run_root>/<name>-<timestamp>/` when `None`.
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in this directory.
+    pub resume: Option<PathBuf>,
+    pub name: String,
+    /// Show an indicatif bar (a terminal) or print plain lines.
+    pub progress_bar: bool,
+    /// Test hook: poison the reward of the world-model batch at this train step, so the NaN
+    /// guard is exercised through the real loss.
+    pub inject_nan_at: Option<u64>,
+    /// Set from a Ctrl-C handler: checkpoint and stop.
+    pub interrupted: Arc<AtomicBool>,
+}
+
+/// How a run ended.
+#[derive(Debug)]
+pub struct TrainSummary {
+    pub run_dir: PathBuf,
+    pub env_steps: u64,
+    pub train_steps: u64,
+    pub episodes: u64,
+    pub last_checkpoint: Option<PathBuf>,
+    pub interrupted: bool,
+}
+
+/// Trains as the config says. Returns how the run ended; an error for a non-finite loss (with
+/// the last good checkpoint named) or any failure on the way.
+pub fn train(
+    config: &Config,
+    resolved_toml: &str,
+    opts: &TrainOptions,
+) -> anyhow::Result<TrainSummary> {
+    let t = &config.train;
+    let mut run = Trainer::start_or_resume(config, resolved_toml, opts)?;
+    let mut interrupted = false;
+    while run.meta.env_steps < t.total_steps {
+        if opts.interrupted.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+        // The device's random stream cannot be saved, so it restarts at every step from the
+        // step's own seed: a run resumed at any step draws what the uncut run drew.
+        opts.device
+            .seed(session::device_seed(t.seed, run.meta.env_steps));
+        // Act and store the step.
+        let warm = run.act_and_store()?;
+        // The train steps the ratio owes (update the world model, imagine, update the
+        // actor-critic), each with its metrics line where one is due.
+        run.train_due(warm)?;
+        run.checkpoint_if_due();
+        run.report_progress();
+    }
+    run.finish(interrupted)
+}
 
 /// What the training loop holds and changes between two env steps.
 ///
@@ -43,7 +107,6 @@ pub(super) struct Trainer<'a> {
     /// The actor-critic's latest stats: it updates on every `imagine_every`-th train step only.
     last_ac: Option<AgentStats>,
     ep: Episode,
-    actor: Actor,
     last_ckpt: Option<PathBuf>,
     /// The step of the newest checkpoint on disk, so the end of the run does not write the same
     /// step again: replacing a checkpoint has a moment where its directory is gone.
@@ -58,8 +121,7 @@ pub(super) struct Trainer<'a> {
     /// `None` only inside a train step, which takes the model by value.
     wm: Option<WorldModel>,
     run_path: PathBuf,
-    wm_cfg: WorldModelConfig,
-    perception: Perception,
+    player: Player,
     space: ActionSpace,
     env: Box<dyn Env>,
 }
@@ -129,11 +191,12 @@ impl<'a> Trainer<'a> {
         {
             bail!("{keys} keys: octorm stores key states as 31-bit masks");
         }
-        let mut perception = Perception::new(config, env.as_ref())?;
-        let wm_cfg = settings::world_model_config(config, space, perception.obj_dim);
+        let mut player = Player::new(config, env.as_ref())?;
+        let obj_dim = player.perception.obj_dim;
+        let wm_cfg = settings::world_model_config(config, space, obj_dim);
         wm_cfg.validate().context("invalid world-model settings")?;
         let agent_cfg = settings::agent_config(config, wm_cfg.feature_dim(), space);
-        let replay_cfg = settings::replay_config(config, perception.obj_dim);
+        let replay_cfg = settings::replay_config(config, obj_dim);
         let t = &config.train;
 
         let restored = match &opts.resume {
@@ -157,7 +220,7 @@ impl<'a> Trainer<'a> {
             },
             restored.run_path.display(),
             env.describe(),
-            perception.describe(),
+            player.perception.describe(),
             wm_cfg.modules,
             wm_cfg.backbone,
             wm_cfg.feature_dim(),
@@ -177,12 +240,10 @@ impl<'a> Trainer<'a> {
         } = restored;
         let rng = meta.rng.clone();
         let saved_at = from.as_ref().map(|_| meta.env_steps);
-        let mut actor = Actor::new(t.env_context, t.acting_context);
         let ep = open_episode(
             session,
             env.as_mut(),
-            &mut perception,
-            &mut actor,
+            &mut player,
             (t.seed, meta.env_steps),
             &opts.device,
             &mut rd,
@@ -206,7 +267,6 @@ impl<'a> Trainer<'a> {
             timers,
             last_ac: None,
             ep,
-            actor,
             last_ckpt: from,
             saved_at,
             rng,
@@ -218,8 +278,7 @@ impl<'a> Trainer<'a> {
             wm_optim,
             wm: Some(wm),
             run_path,
-            wm_cfg,
-            perception,
+            player,
             space,
             env,
         })
@@ -229,23 +288,26 @@ impl<'a> Trainer<'a> {
     /// random before warm-up and with probability `epsilon`, else the actor's), steps the
     /// environment and stores the step; at the episode's end logs it and starts the next.
     /// Returns whether the replay was warm, that is, whether this step owes train steps.
-    pub(super) fn act_one_step(&mut self) -> anyhow::Result<bool> {
+    pub(super) fn act_and_store(&mut self) -> anyhow::Result<bool> {
         let t = &self.config.train;
         let t0 = Instant::now();
-        let perceived = self.perception.perceive(&self.ep.frame)?;
         let warm = self.replay.len() as u64 >= t.warmup_steps.max(t.batch_length as u64);
         let wm_v = self.wm.as_ref().expect(HELD).valid();
-        let obs = single_observation(&perceived, &self.wm_cfg, &self.opts.device);
-        let (action, latents) = if self.ep.first {
-            // Every episode starts with NOOP (action 0 of the minimal set).
-            (0, None)
-        } else if !warm || self.rng.random::<f64>() < t.epsilon {
-            (self.space.random_code(&mut self.rng), None)
-        } else {
-            self.actor
-                .act(&wm_v, &self.agent, &obs, &mut self.rng, false)
-        };
-        self.actor.record(&wm_v, obs, latents, action as i64);
+        let space = self.space;
+        let (perceived, action) = self.player.act(
+            &self.ep.frame,
+            &wm_v,
+            &self.agent,
+            &self.opts.device,
+            &mut self.rng,
+            |rng| {
+                if !warm || rng.random::<f64>() < t.epsilon {
+                    Choice::Given(space.random_code(rng))
+                } else {
+                    Choice::Policy { greedy: false }
+                }
+            },
+        )?;
         let step = self.env.step(&self.space.action(action))?;
         for note in self.env.take_notes() {
             self.rd
@@ -298,8 +360,7 @@ impl<'a> Trainer<'a> {
             meta.env_steps, meta.episodes, ep.ret, ep.len
         ));
         ep.frame = self.env.reset(None)?.frame;
-        self.perception.reset();
-        self.actor.clear();
+        self.player.begin_episode();
         (ep.ret, ep.len, ep.first) = (0.0, 0, true);
         Ok(())
     }
@@ -472,7 +533,7 @@ impl<'a> Trainer<'a> {
     fn snapshot(&mut self) -> Session {
         self.meta.rng = self.rng.clone();
         self.meta.normalizer = self.agent.normalizer.clone();
-        capture(self.env.as_ref(), &self.perception, &self.ep, &self.actor)
+        capture(self.env.as_ref(), &self.player, &self.ep)
     }
 
     fn write_checkpoint(&mut self, session: &Session) -> anyhow::Result<PathBuf> {
@@ -502,20 +563,7 @@ fn resume_from(
     let device = device.clone().autodiff();
     let ckpt = checkpoint::resolve(resume)?;
     let m = checkpoint::load_meta(&ckpt)?;
-    // Compared as parsed and written again, so a run recorded before a config key existed
-    // (and so without it) still matches its own config with that key's default.
-    let recorded = crate::config::parse(
-        &ckpt.join("meta.json").display().to_string(),
-        &m.config,
-        &[],
-    )
-    .map(|c| toml::to_string_pretty(&c).expect("a config serialises to TOML"))?;
-    if recorded != resolved_toml {
-        bail!(
-            "{} was trained with a different config; resume uses the run's own config.toml (differences are not applied)",
-            ckpt.display()
-        );
-    }
+    resume::check_trained_with(&ckpt, &m, resolved_toml)?;
     let mut wm = m.world_model.init(&device);
     checkpoint::load_weights(&mut wm, &ckpt.join(checkpoint::WORLD_MODEL_FILE))?;
     let mut wm_optim = WorldModelOptimizer::new(&m.world_model);
@@ -714,7 +762,7 @@ fn save_checkpoint(
 }
 
 /// The loop's state for the checkpoint.
-fn capture(env: &dyn Env, perception: &Perception, ep: &Episode, actor: &Actor) -> Session {
+fn capture(env: &dyn Env, player: &Player, ep: &Episode) -> Session {
     let env_state = match env.save_state() {
         Ok(Some(bytes)) => Ok(bytes),
         Ok(None) => Err(format!(
@@ -723,7 +771,12 @@ fn capture(env: &dyn Env, perception: &Perception, ep: &Episode, actor: &Actor) 
         )),
         Err(e) => Err(format!("the environment could not save its state: {e}")),
     };
-    Session::capture(env_state, perception.save_state(), ep, actor)
+    Session::capture(
+        env_state,
+        player.perception.save_state(),
+        ep,
+        &player.history,
+    )
 }
 
 /// The episode a run starts with: the saved one where the session can continue it, else a new
@@ -731,17 +784,17 @@ fn capture(env: &dyn Env, perception: &Perception, ep: &Episode, actor: &Actor) 
 fn open_episode(
     saved: Option<Session>,
     env: &mut dyn Env,
-    perception: &mut Perception,
-    actor: &mut Actor,
+    player: &mut Player,
     (seed, step): (u64, u64),
     device: &Device,
     rd: &mut RunDir,
 ) -> anyhow::Result<Episode> {
     let (mut recent, mut probes) = (VecDeque::new(), Vec::new());
     if let Some(s) = saved {
-        match continue_session(&s, env, perception, actor.mode, device) {
+        let mode = player.history.mode;
+        match continue_session(&s, env, &mut player.perception, mode, device) {
             Ok((ep, history)) => {
-                actor.history = history.into();
+                player.history.history = history.into();
                 rd.log(&format!(
                     "resume at step {step}: the episode goes on from its step {}",
                     ep.len
@@ -758,7 +811,8 @@ fn open_episode(
         }
     }
     let frame = env.reset(Some(seed.wrapping_add(step)))?.frame;
-    perception.reset();
+    // The history is empty here: a new player's, or one whose session did not continue.
+    player.perception.reset();
     Ok(Episode {
         frame,
         ret: 0.0,

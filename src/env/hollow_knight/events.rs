@@ -3,7 +3,7 @@
 //!
 //! The OC-STORM reference's mod (`HKRLEnv.dll`) writes `custom_log.log` in the game's
 //! LocalLow save folder, one line per event, `<id>: <message>` with a counter `id`. The
-//! messages it writes (SPEC.md section 7):
+//! messages it writes (docs/method.md section 7):
 //!
 //! | line                                      | [`Event`]                          |
 //! |-------------------------------------------|------------------------------------|

@@ -1,4 +1,4 @@
-//! Hollow Knight boss fights (SPEC.md section 7), played over TCP: the game runs on a Windows
+//! Hollow Knight boss fights (docs/method.md section 7), played over TCP: the game runs on a Windows
 //! machine with the event mod and the game-side bridge, which listens for this environment,
 //! the trainer side. The wire protocol is in [`protocol`] and
 //! `docs/hollow-knight-protocol.md`; the mod's log lines in [`events`].
@@ -40,69 +40,25 @@
 //! stderr (`hollow_knight: ...`) and kept in [`HollowKnightEnv::notes`]. A refused handshake
 //! (another protocol version, a wrong token) is an error at once: retrying cannot fix it.
 
+pub mod error;
 pub mod events;
 pub mod protocol;
 pub mod reward;
 
-use super::{Action, ActionSpace, Env, EnvError, Frame, Observation, Step};
+pub use error::HollowKnightError;
+
+use super::frame::Frame;
+use super::interface::{Action, ActionSpace, Env, EnvError, Observation, Step};
 use crate::config::EnvSection;
 use protocol::{GameConfig, Message, ProtocolError};
 use reward::{RewardTerms, Scorer};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// The keys, in bit order.
 pub const KEYS: [&str; 8] = ["W", "A", "S", "D", "J", "K", "L", "I"];
 /// The longest wait between two connection attempts.
 const MAX_BACKOFF: Duration = Duration::from_secs(30);
-
-/// What can stop the Hollow Knight environment.
-#[derive(Debug, thiserror::Error)]
-pub enum HollowKnightError {
-    #[error("cannot read the Hollow Knight token file {path}")]
-    TokenFile {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("the Hollow Knight token file {0} is empty")]
-    EmptyTokenFile(PathBuf),
-    #[error("cannot resolve the Hollow Knight bridge address `{address}`: {detail}")]
-    Address { address: String, detail: String },
-    #[error(
-        "cannot reach the Hollow Knight bridge at {address} after {attempts} attempt{} in {seconds:.1} s; last error: {last}",
-        plural(.attempts)
-    )]
-    Unreachable {
-        address: String,
-        attempts: u32,
-        seconds: f64,
-        last: String,
-    },
-    #[error("the Hollow Knight bridge at {address} refused this trainer")]
-    Refused {
-        address: String,
-        #[source]
-        source: ProtocolError,
-    },
-    #[error(
-        "the Hollow Knight bridge at {address} announces {got}; this environment needs {expected}"
-    )]
-    Incompatible {
-        address: String,
-        got: String,
-        expected: String,
-    },
-    #[error(
-        "unknown Hollow Knight boss `{boss}` and no env.major_enemies given; known bosses: {known}"
-    )]
-    UnknownBoss { boss: String, known: String },
-}
-
-fn plural(n: &u32) -> &'static str {
-    if *n == 1 { "" } else { "s" }
-}
 
 /// Connection and retry settings, from the config.
 #[derive(Debug, Clone)]

@@ -55,7 +55,7 @@
 //! row-major, top row first) or `png` (an 8-bit PNG of exactly `width x height`).
 
 use super::events::Event;
-use crate::env::Frame;
+use crate::env::frame::Frame;
 use serde::{Deserialize, Serialize};
 use std::io::{Read, Write};
 

@@ -12,7 +12,7 @@
 //! - `Heal{hp, amount}`: `reward += 2 * amount` (the reference's `2 * amount /
 //!   healing_normalize_factor` with the factor 1), and the player's health becomes `hp`.
 //! - `DamageTaken{hp}`: no reward; the step is a life loss (stored by the replay buffer as a
-//!   termination, SPEC.md section 7), and the player's health becomes `hp`.
+//!   termination, docs/method.md section 7), and the player's health becomes `hp`.
 //! - `SceneChanged{scene}` with `scene` the boss hub (`GG_Workshop`): the fight is over, the
 //!   step terminates the episode; it is a win when the player's health is above 0.
 //! - `EnableEnemy` and unknown events: nothing.

@@ -17,9 +17,9 @@
 //! single-threaded passes (scale, shift, log), each with its own backward; here it is the
 //! softmax and one parallel pass forward, and one backward from the softmax's output.
 
-use super::conv::{f32_data, on_flex_f32};
-use super::norm_act::{exp, lane_sum, ln_positive, sigmoid};
+use super::flex::{f32_data, on_flex_f32};
 use super::simd::vectorised;
+use super::vector::{exp, lane_sum, ln_positive, sigmoid};
 use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -428,7 +428,7 @@ pub fn log_softmax<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 
 /// `ln((1 - unimix) softmax(x) + unimix / n)` over the last axis (of `n`), fused on flex:
 /// the log-probabilities of a categorical latent with its uniform floor (see
-/// [`unimix_log_probs`](super::latent::unimix_log_probs)).
+/// [`unimix_log_probs`](crate::model::latent::unimix_log_probs)).
 ///
 /// # Shapes
 /// - `x`, output: `[..., n]`
@@ -516,7 +516,7 @@ mod tests {
         }
         // Masked attention scores: a large negative bias on part of each row.
         let scores = Tensor::<4>::random([2, 3, 5, 5], Distribution::Normal(0.0, 1.0), &device);
-        let mask = super::super::transformer::causal_mask_bias(5, 0, &device);
+        let mask = crate::model::transformer::causal_mask_bias(5, 0, &device);
         check(scores + mask.reshape([1, 1, 5, 5]), "softmax", softmax);
     }
 

@@ -75,8 +75,8 @@ pub(crate) fn baseline_only<R>(f: impl FnOnce() -> R) -> R {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::kernels::{activation, conv, layer_norm, norm_act};
     use crate::model::optim::ClippedAdam;
-    use crate::model::{activation, conv, layer_norm, norm_act};
     use burn::module::Module;
     use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
     use burn::nn::{BatchNorm, BatchNormConfig, LayerNorm, LayerNormConfig, PaddingConfig2d};

@@ -9,10 +9,10 @@ use std::time::Instant;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Distribution, Int, Tensor, TensorData};
 
-use super::config::{ModuleSelection, WorldModelConfig};
-use super::error::ModelError;
-use super::optim::WorldModelOptimizer;
-use super::world_model::{Observation, WorldModelBatch};
+use crate::model::config::{ModuleSelection, WorldModelConfig};
+use crate::model::error::ModelError;
+use crate::model::optim::WorldModelOptimizer;
+use crate::model::world_model::{Observation, WorldModelBatch};
 
 /// One configuration to time.
 #[derive(Debug, Clone)]
@@ -53,14 +53,14 @@ impl BenchCase {
 pub fn cases() -> Vec<BenchCase> {
     let small = WorldModelConfig {
         obj_dim: 128,
-        obj_hidden: 256,
-        obj_embed: 64,
-        obj_categoricals: 8,
-        obj_classes: 8,
+        object_hidden: 256,
+        object_embed: 64,
+        object_categoricals: 8,
+        object_classes: 8,
         image_size: 32,
-        vis_stem_channels: 16,
-        vis_categoricals: 16,
-        vis_classes: 16,
+        visual_channels: 16,
+        visual_categoricals: 16,
+        visual_classes: 16,
         d_model: 64,
         ffn_hidden: 128,
         ..WorldModelConfig::paper(ModuleSelection::Both, 2, 128, 18)
@@ -70,7 +70,7 @@ pub fn cases() -> Vec<BenchCase> {
         BenchCase::paper("paper-both-k3", ModuleSelection::Both, 3),
         BenchCase::paper("paper-visual", ModuleSelection::Visual, 0),
         BenchCase::paper("paper-objects-k2", ModuleSelection::Objects, 2),
-        // The shape of the training issue's speed target (README, "Benchmarks"): a world-model
+        // The shape of the training issue's speed target (docs/performance.md): a world-model
         // batch of 16 x 32 and a quarter of a 4 x 128 = 512-trajectory imagination, which is
         // how that target counts imagination into one amortised train step.
         BenchCase {

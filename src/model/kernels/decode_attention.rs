@@ -9,15 +9,15 @@
 //!
 //! Here each sequence's heads are one task: the scores are dot products of the query, read in
 //! place from the fused q/k/v product's output, with the cached keys, then the softmax as
-//! `model::activation`'s (max, `exp`, sum, one reciprocal), then the weighted sum of the cached
+//! `model::kernels::activation`'s (max, `exp`, sum, one reciprocal), then the weighted sum of the cached
 //! values, written straight into the `[sequences, d_model]` context. Rows are independent and
 //! each row's sums run in a fixed order, so results do not depend on the thread count; they
 //! match burn's ops up to the products' rounding (a test checks < 1e-5). Other backends, and the
 //! autodiff device (whose attention weights take dropout), run burn's ops.
 
-use super::conv::{f32_data, on_flex_f32_with};
-use super::norm_act::{exp, lane_dot, lane_sum};
+use super::flex::{f32_data, on_flex_f32_with};
 use super::simd::vectorised;
+use super::vector::{exp, lane_dot, lane_sum};
 use crate::alloc::uninit_f32;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::flex::FlexTensor;

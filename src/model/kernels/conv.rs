@@ -44,8 +44,10 @@
 //! (64 frames): im2col 4.2 -> 1.7 ms, col2im 3.0 -> 2.2 ms; 64 -> 128: 1.1 -> 0.6 ms and
 //! 0.85 -> 0.76 ms. At 16 values a run the general path is as fast, so it stays there.
 
-use super::norm_act::{affine, batch_norm_silu, channel_values, sigmoid};
+use super::flex::{channel_values, f32_data, on_flex_f32_with};
+use super::norm_act::{affine, batch_norm_silu};
 use super::simd::vectorised;
+use super::vector::sigmoid;
 use crate::alloc::uninit_f32;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -57,7 +59,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::nn::{BatchNorm, PaddingConfig2d};
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
 /// Convolutions whose gradients are gemms (see the module doc). Square kernels and strides,
@@ -426,7 +428,7 @@ impl<B: Backend + GemmConv, C: CheckpointStrategy> GemmConv for Autodiff<B, C> {
     }
 }
 
-/// The backward of the gradient kernels themselves (here and in `model::linear`): octorm never
+/// The backward of the gradient kernels themselves (here and in `model::kernels::linear`): octorm never
 /// takes second-order gradients, so reaching it is a bug to report rather than a silently wrong
 /// zero.
 #[derive(Debug)]
@@ -530,21 +532,6 @@ fn with_bias(y: Tensor<4>, bias: Option<&burn::module::Param<Tensor<1>>>) -> Ten
     }
 }
 
-/// The kernels run on flex (with or without autodiff) in f32.
-pub(crate) fn on_flex_f32<const D: usize>(x: &Tensor<D>) -> bool {
-    let device = x.device();
-    x.dtype() == DType::F32 && (device == Device::flex() || device == Device::flex().autodiff())
-}
-
-/// [`on_flex_f32`] for `x`, with the module parameter `param` on the same device: the kernels
-/// take all their operands as one backend's, and mixed ones are misread, not refused.
-pub(crate) fn on_flex_f32_with<const D: usize, const E: usize>(
-    x: &Tensor<D>,
-    param: &Tensor<E>,
-) -> bool {
-    on_flex_f32(x) && param.device() == x.device()
-}
-
 fn square_plain(
     stride: [usize; 2],
     kernel: [usize; 2],
@@ -594,17 +581,6 @@ fn dims4(t: &FlexTensor) -> [usize; 4] {
     let s = t.shape();
     assert_eq!(s.num_dims(), 4, "a convolution takes 4-d tensors");
     [s[0], s[1], s[2], s[3]]
-}
-
-/// `t` as contiguous f32 data, what every fused CPU kernel (here, `norm_act`, `layer_norm`,
-/// `activation`, `adam`) reads.
-pub(crate) fn f32_data(t: &FlexTensor) -> FlexTensor {
-    assert_eq!(
-        t.dtype(),
-        DType::F32,
-        "the fused CPU kernels take f32 tensors"
-    );
-    t.to_contiguous()
 }
 
 /// Output pixels per gemm: frames are grouped until a chunk has about this many, so small
@@ -1534,6 +1510,7 @@ fn forward_and_weight_grad(
 mod tests {
     use super::*;
     use burn::nn::conv::{Conv2dConfig, ConvTranspose2dConfig};
+    use burn::tensor::Device;
     use burn::tensor::Distribution;
 
     fn rel_err<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {

@@ -18,19 +18,18 @@
 //! statistics otherwise, and the same momentum update. Other backends and dtypes, and inference
 //! statistics on an autodiff device (a frozen layer), run burn's `silu(norm.forward(x))`.
 
-use super::conv::{f32_data, on_flex_f32_with};
+use super::autodiff::{NormState, norm_backward, norm_with_stats};
+use super::flex::{channel_values, f32_data, on_flex_f32_with, with_vector_pair};
 use super::simd::vectorised;
+use super::vector::{MIN_TASK_VALUES, SUM_BLOCK, lane_dot, lane_sum, sigmoid};
 use crate::alloc::uninit_f32;
-use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{
-    Autodiff, AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension,
-};
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::BatchNorm;
 use burn::tensor::activation::silu;
 use burn::tensor::{Tensor, TensorData};
@@ -188,15 +187,9 @@ impl FusedBatchNormSilu for Flex {
 struct BatchNormSiluBackward;
 
 impl<B: Backend + FusedBatchNormSilu> Backward<B, 3> for BatchNormSiluBackward {
-    /// Input, gamma and beta as checkpoints; the batch statistics as the forward computed them.
-    type State = (
-        NodeId,
-        NodeId,
-        NodeId,
-        B::FloatTensorPrimitive,
-        B::FloatTensorPrimitive,
-        f64,
-    );
+    /// Input, gamma and beta as checkpoints; the batch statistics as the forward computed
+    /// them; epsilon.
+    type State = NormState<B, f64>;
 
     fn backward(
         self,
@@ -204,19 +197,7 @@ impl<B: Backend + FusedBatchNormSilu> Backward<B, 3> for BatchNormSiluBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_x, node_gamma, node_beta] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let (x_state, gamma_state, beta_state, mean, variance, epsilon) = ops.state;
-        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-        let gamma = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(gamma_state);
-        let beta = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(beta_state);
-        let (dx, dgamma, dbeta) =
-            B::batch_norm_silu_train_backward(x, gamma, beta, mean, variance, epsilon, grad);
-        for (node, g) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        norm_backward::<B, _>(ops, grads, checkpointer, B::batch_norm_silu_train_backward);
     }
 }
 
@@ -227,38 +208,12 @@ impl<B: Backend + FusedBatchNormSilu, C: CheckpointStrategy> FusedBatchNormSilu 
         beta: FloatTensor<Self>,
         epsilon: f64,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        match BatchNormSiluBackward
-            .prepare::<C>([x.node(), gamma.node(), beta.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let xs = prep.checkpoint(&x);
-                let gs = prep.checkpoint(&gamma);
-                let bs = prep.checkpoint(&beta);
-                let (y, mean, variance) = B::batch_norm_silu_train(
-                    x.into_primitive(),
-                    gamma.into_primitive(),
-                    beta.into_primitive(),
-                    epsilon,
-                );
-                let y = prep.finish((xs, gs, bs, mean.clone(), variance.clone(), epsilon), y);
-                (y, Self::from_inner(mean), Self::from_inner(variance))
-            }
-            OpsKind::UnTracked(prep) => {
-                let (y, mean, variance) = B::batch_norm_silu_train(
-                    x.into_primitive(),
-                    gamma.into_primitive(),
-                    beta.into_primitive(),
-                    epsilon,
-                );
-                (
-                    prep.finish(y),
-                    Self::from_inner(mean),
-                    Self::from_inner(variance),
-                )
-            }
-        }
+        norm_with_stats::<B, C, _, _>(
+            BatchNormSiluBackward,
+            [x, gamma, beta],
+            epsilon,
+            |x, gamma, beta| B::batch_norm_silu_train(x, gamma, beta, epsilon),
+        )
     }
 
     fn batch_norm_silu_train_backward(
@@ -343,27 +298,6 @@ pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     ))
 }
 
-/// A tensor shaped like `like` and two 1-d vectors (per channel, per row), as the kernels
-/// return them.
-pub(super) fn with_vector_pair(
-    values: Vec<f32>,
-    like: &FlexTensor,
-    a: Vec<f32>,
-    b: Vec<f32>,
-) -> (FlexTensor, FlexTensor, FlexTensor) {
-    let c = a.len();
-    (
-        FlexTensor::from_data(TensorData::new(values, like.shape().to_vec())),
-        FlexTensor::from_data(TensorData::new(a, [c])),
-        FlexTensor::from_data(TensorData::new(b, [c])),
-    )
-}
-
-/// A per-channel vector's values (`[channels]`), as f32.
-pub(super) fn channel_values(t: &FlexTensor) -> Vec<f32> {
-    f32_data(t).storage::<f32>().to_vec()
-}
-
 /// `(scale, shift, 1 / sqrt(var + ε))` of one channel, with `γ x̂ + β = scale x + shift`: the
 /// norm and its affine folded into one product.
 pub(super) fn affine(
@@ -382,107 +316,6 @@ pub(super) fn affine(
     )
 }
 
-#[inline(always)]
-pub(super) fn sigmoid(z: f32) -> f32 {
-    1.0 / (1.0 + exp(-z))
-}
-
-/// `e^x` for f32 to about 2e-7 relative (degree-6 polynomial on `x - n ln 2`, `|x - n ln 2|
-/// <= ln 2 / 2`), without branches or a libm call, so the loops above vectorise: libm's
-/// scalar `expf` was the largest single cost of burn's SiLU here. Saturates below -87.3
-/// (to about 1e-38) and above 88.3; NaN stays NaN.
-#[inline(always)]
-pub(super) fn exp(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    // ln 2 split so that n · LN2_HI is exact for the n that occur.
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    // Adding and subtracting 1.5 · 2^23 rounds to the nearest integer.
-    const ROUND: f32 = 12_582_912.0;
-    let x = x.clamp(-87.3, 88.3);
-    let t = x * LOG2E + ROUND;
-    let n = t - ROUND;
-    let r = x - n * LN2_HI - n * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    // The low bits of `t` hold n in two's complement: 2^n is their sum with the exponent
-    // bias, shifted into the exponent field (no float-to-int conversion, which vectorises
-    // badly).
-    p * f32::from_bits(t.to_bits().wrapping_add(127) << 23)
-}
-
-/// `ln x` for positive normal f32 `x` to about 2e-7 (absolute below 1, relative above),
-/// without branches or a libm call, so the loops that call it vectorise as [`exp`]'s do: libm's
-/// scalar `logf` was most of the latents' mixed log-softmax. `x = m 2^e` with `m` in
-/// `[√½, √2)` from the float's bits, then Cephes' `logf` polynomial in `m - 1`. NaN stays NaN;
-/// zero, negative, subnormal and infinite `x` are outside its domain.
-#[inline(always)]
-pub(super) fn ln_positive(x: f32) -> f32 {
-    let bits = x.to_bits();
-    // The mantissa as a float in [1, 2), and the unbiased exponent.
-    let m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
-    let e = ((bits >> 23) & 0xff) as i32 - 127;
-    let big = m >= std::f32::consts::SQRT_2;
-    let (m, e) = if big { (m * 0.5, e + 1) } else { (m, e) };
-    let e = e as f32;
-    let f = m - 1.0;
-    let z = f * f;
-    let p = 7.037_683_6e-2;
-    let p = p * f - 1.151_461e-1;
-    let p = p * f + 1.167_699_9e-1;
-    let p = p * f - 1.242_014_1e-1;
-    let p = p * f + 1.424_932_3e-1;
-    let p = p * f - 1.666_805_8e-1;
-    let p = p * f + 2.000_071_4e-1;
-    let p = p * f - 2.499_999_4e-1;
-    let p = p * f + 3.333_333e-1;
-    // ln 2 split as in `exp`, so e · 0.693359375 is exact.
-    let y = p * f * z + e * -2.121_944_4e-4 - 0.5 * z;
-    let ln = f + y + e * 0.693_359_4;
-    if x.is_nan() { x } else { ln }
-}
-
-/// Lanes of partial sums: a float sum in one accumulator is a serial chain the compiler may
-/// not reorder, so it would not vectorise.
-pub(super) const LANES: usize = 8;
-
-/// Elements per block where a loop writes values and then sums them (1 KiB, in L1).
-const SUM_BLOCK: usize = 256;
-
-/// Sums of `f(x)` over `xs` in [`LANES`] interleaved accumulators.
-#[inline(always)]
-pub(super) fn lane_sum<F: Fn(f32) -> f32>(xs: &[f32], f: F) -> f32 {
-    let mut s = [0f32; LANES];
-    let whole = xs.len() / LANES * LANES;
-    for chunk in xs[..whole].chunks_exact(LANES) {
-        for i in 0..LANES {
-            s[i] += f(chunk[i]);
-        }
-    }
-    for &x in &xs[whole..] {
-        s[0] += f(x);
-    }
-    s.iter().sum()
-}
-
-/// `Σ f(a_i, b_i)` in [`LANES`] interleaved accumulators (a fixed order).
-#[inline(always)]
-pub(super) fn lane_dot<F: Fn(f32, f32) -> f32>(a: &[f32], b: &[f32], f: F) -> f32 {
-    let mut s = [0f32; LANES];
-    let whole = a.len() / LANES * LANES;
-    for (a, b) in a[..whole].chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
-        for i in 0..LANES {
-            s[i] += f(a[i], b[i]);
-        }
-    }
-    for (&a, &b) in a[whole..].iter().zip(&b[whole..]) {
-        s[0] += f(a, b);
-    }
-    s.iter().sum()
-}
-
 /// A pointer into the output that the channel tasks write at disjoint places.
 #[derive(Clone, Copy)]
 struct SendPtr(*mut f32);
@@ -498,12 +331,6 @@ impl SendPtr {
         unsafe { std::slice::from_raw_parts_mut(self.0.add(range.start), range.len()) }
     }
 }
-
-/// Fewest values per parallel task of the normalisation kernels: handing work to the thread
-/// pool from outside it costs about 11 µs a call here (2-core EPYC, measured with a bare
-/// `par_chunks_mut`), more than normalising a few rows or one frame's small planes (the
-/// acting step). A single task runs on the calling thread.
-pub(super) const MIN_TASK_VALUES: usize = 1 << 14;
 
 /// An NCHW activation seen as `batch x channels` planes of `height x width`.
 #[derive(Clone, Copy)]
@@ -691,50 +518,6 @@ mod tests {
                 assert!(err < 1e-4, "d{name} {b}x{c}x{h}x{w}: {err}");
             }
         }
-    }
-
-    #[test]
-    fn ln_is_close_to_libm() {
-        use std::f32::consts::SQRT_2;
-        let mut worst = 0f32;
-        let mut x = 1.2e-38f32;
-        while x < 3.0e38 {
-            for y in [
-                x,
-                x * 1.000_123,
-                x * SQRT_2 * 0.999_99,
-                x * SQRT_2 * 1.000_01,
-                x * 1.999_9,
-            ] {
-                let want = y.ln();
-                worst = worst.max((ln_positive(y) - want).abs() / want.abs().max(1.0));
-            }
-            x *= 1.37;
-        }
-        for i in 1..20_000 {
-            let y = i as f32 * 1e-4;
-            let want = y.ln();
-            worst = worst.max((ln_positive(y) - want).abs() / want.abs().max(1.0));
-        }
-        assert!(worst < 3e-7, "worst error {worst}");
-        assert_eq!(ln_positive(1.0), 0.0);
-        assert!(ln_positive(f32::NAN).is_nan());
-    }
-
-    #[test]
-    fn exp_is_close_to_libm() {
-        let mut worst = 0f32;
-        for i in -8700..=8800 {
-            let x = i as f32 * 0.01 + 0.003;
-            let want = x.exp();
-            worst = worst.max(((exp(x) - want) / want).abs());
-        }
-        assert!(worst < 1e-6, "worst relative error {worst}");
-        assert_eq!(exp(0.0), 1.0);
-        assert!(exp(-1000.0) >= 0.0 && exp(-1000.0) < 1e-37);
-        assert!(exp(1000.0).is_finite());
-        // A NaN stays NaN, so the train step's non-finite guard still sees it.
-        assert!(exp(f32::NAN).is_nan() && sigmoid(f32::NAN).is_nan());
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! `octorm bench train-step`: the amortised train step exactly as the training loop runs it
-//! ([`train_step`](super::train_step) on a replay of random steps), per part and in total, and
-//! the policy's sample step, in the shape of the paper's runtime table. The sample step is
+//! ([`train_step`] on a replay of random steps), per part and in total, and the policy's sample
+//! step as acting runs it ([`ActingHistory::step`]), in the shape of the paper's runtime table. The sample step is
 //! timed twice: with the case's acting context (re-encoding it every step, as the reference)
 //! and with cached posteriors (one frame encoded a step).
 //!
@@ -16,14 +16,16 @@ use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::checkpoint::Meta;
-use super::{Actor, settings, single_observation, train_step};
+use super::world_model::materialize_params;
 use crate::agent::Agent;
 use crate::config::{ActingContext, Config, Modules, TrainSection};
 use crate::env::ActionSpace;
-use crate::model::bench::materialize_params;
 use crate::model::{WorldModel, WorldModelOptimizer};
 use crate::replay::{ReplayBuffer, Transition};
+use crate::train::acting::{ActingHistory, Choice, Perceived, single_observation};
+use crate::train::checkpoint::Meta;
+use crate::train::settings;
+use crate::train::step::{StepFailure, train_step};
 
 /// One configuration to time: the paper's model on a synthetic replay.
 #[derive(Debug, Clone)]
@@ -258,10 +260,10 @@ fn time_schedule(
             wm = w;
             let report = match report {
                 Ok(r) => r,
-                Err(super::StepFailure::NonFinite(name)) => {
+                Err(StepFailure::NonFinite(name)) => {
                     anyhow::bail!("{name} is not finite in bench case {}", case.name)
                 }
-                Err(super::StepFailure::Replay(e)) => return Err(e),
+                Err(StepFailure::Replay(e)) => return Err(e),
             };
             for (sum, s) in total.iter_mut().zip(report.seconds) {
                 *sum += s;
@@ -297,7 +299,7 @@ fn time_policy(
     device: &Device,
 ) -> f64 {
     let wm_cfg = wm.config();
-    let mut actor = Actor::new(t.env_context, mode);
+    let mut history = ActingHistory::new(t.env_context, mode);
     let mut ms = Vec::new();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let side = wm_cfg.image_size;
@@ -309,7 +311,7 @@ fn time_policy(
     // At least POLICY_STEPS timed steps: a step takes milliseconds, and the median of two
     // (as many as `reps`) swung by 30 % between runs.
     for i in 0..(t.env_context + 4 + warmup + reps.max(POLICY_STEPS)) {
-        let perceived = super::Perceived {
+        let perceived = Perceived {
             frame: (0..side * side * 3).map(|_| rng.random::<u8>()).collect(),
             objects: (0..k * wm_cfg.obj_dim)
                 .map(|_| rng.random::<f32>() - 0.5)
@@ -317,15 +319,13 @@ fn time_policy(
             presence: vec![true; k],
         };
         let obs = single_observation(&perceived, wm_cfg, device);
+        // An episode's first step is a NOOP, as in training: there is no history yet. The
+        // step is timed with its recording into the history, as acting runs it.
         let start = Instant::now();
-        // An episode's first step is a NOOP, as in training: the actor needs a history.
-        let (action, latents) = if i == 0 {
-            (0, None)
-        } else {
-            actor.act(wm, agent, &obs, &mut rng, false)
-        };
+        history.step(wm, agent, obs, &mut rng, |_| Choice::Policy {
+            greedy: false,
+        });
         let elapsed = start.elapsed().as_secs_f64() * 1e3;
-        actor.record(wm, obs, latents, action as i64);
         if i >= t.env_context + 4 + warmup {
             ms.push(elapsed);
         }

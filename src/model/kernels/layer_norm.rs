@@ -18,20 +18,19 @@
 //! it built the module with. Other backends and dtypes, and modules without a bias, run burn's
 //! own ops.
 
-use super::conv::{f32_data, on_flex_f32_with};
-use super::norm_act::{MIN_TASK_VALUES, lane_dot, lane_sum, sigmoid, with_vector_pair};
+use super::autodiff::{NormState, norm_backward, norm_with_stats};
+use super::flex::with_vector_pair;
+use super::flex::{f32_data, on_flex_f32_with};
 use super::simd::vectorised;
+use super::vector::{MIN_TASK_VALUES, lane_dot, lane_sum, sigmoid};
 use crate::alloc::uninit_f32;
-use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{
-    Autodiff, AutodiffBackend, Backend, Dispatch, Flex, TensorMetadata, backend_extension,
-};
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, TensorMetadata, backend_extension};
 use burn::nn::LayerNorm;
 use burn::tensor::Tensor;
 use burn::tensor::activation::silu;
@@ -197,15 +196,9 @@ impl FusedLayerNorm for Flex {
 struct LayerNormBackward;
 
 impl<B: Backend + FusedLayerNorm> Backward<B, 3> for LayerNormBackward {
-    /// Input, gamma and beta as checkpoints; the row statistics as the forward computed them.
-    type State = (
-        NodeId,
-        NodeId,
-        NodeId,
-        B::FloatTensorPrimitive,
-        B::FloatTensorPrimitive,
-        bool,
-    );
+    /// Input, gamma and beta as checkpoints; the row statistics as the forward computed them;
+    /// whether SiLU follows.
+    type State = NormState<B, bool>;
 
     fn backward(
         self,
@@ -213,19 +206,7 @@ impl<B: Backend + FusedLayerNorm> Backward<B, 3> for LayerNormBackward {
         grads: &mut Gradients,
         checkpointer: &mut Checkpointer,
     ) {
-        let [node_x, node_gamma, node_beta] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let (x_state, gamma_state, beta_state, mean, rstd, silu) = ops.state;
-        let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-        let gamma = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(gamma_state);
-        let beta = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(beta_state);
-        let (dx, dgamma, dbeta) =
-            B::fused_layer_norm_backward(x, gamma, beta, mean, rstd, silu, grad);
-        for (node, g) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
-            if let Some(node) = node {
-                grads.register::<B>(node.id, g);
-            }
-        }
+        norm_backward::<B, _>(ops, grads, checkpointer, B::fused_layer_norm_backward);
     }
 }
 
@@ -237,40 +218,12 @@ impl<B: Backend + FusedLayerNorm, C: CheckpointStrategy> FusedLayerNorm for Auto
         epsilon: f64,
         silu: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        match LayerNormBackward
-            .prepare::<C>([x.node(), gamma.node(), beta.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let xs = prep.checkpoint(&x);
-                let gs = prep.checkpoint(&gamma);
-                let bs = prep.checkpoint(&beta);
-                let (y, mean, rstd) = B::fused_layer_norm(
-                    x.into_primitive(),
-                    gamma.into_primitive(),
-                    beta.into_primitive(),
-                    epsilon,
-                    silu,
-                );
-                let y = prep.finish((xs, gs, bs, mean.clone(), rstd.clone(), silu), y);
-                (y, Self::from_inner(mean), Self::from_inner(rstd))
-            }
-            OpsKind::UnTracked(prep) => {
-                let (y, mean, rstd) = B::fused_layer_norm(
-                    x.into_primitive(),
-                    gamma.into_primitive(),
-                    beta.into_primitive(),
-                    epsilon,
-                    silu,
-                );
-                (
-                    prep.finish(y),
-                    Self::from_inner(mean),
-                    Self::from_inner(rstd),
-                )
-            }
-        }
+        norm_with_stats::<B, C, _, _>(
+            LayerNormBackward,
+            [x, gamma, beta],
+            silu,
+            |x, gamma, beta| B::fused_layer_norm(x, gamma, beta, epsilon, silu),
+        )
     }
 
     fn fused_layer_norm_backward(

@@ -13,7 +13,7 @@
 //! checkpoint is unchanged, and takes burn's own `Adam` for other backends, dtypes, AMSGrad or
 //! weight decay (none of which octorm configures).
 
-use super::conv::{f32_data, on_flex_f32};
+use super::flex::{f32_data, on_flex_f32};
 use super::simd::vectorised;
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;

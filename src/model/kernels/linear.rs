@@ -26,9 +26,8 @@
 //! module, so parameters, initialisation and checkpoints are unchanged; other backends and
 //! dtypes run `Linear::forward`.
 
-use super::conv::{
-    Operand, SecondOrder, Strided, Threads, f32_data, gemm_strided, on_flex_f32_with,
-};
+use super::conv::{Operand, SecondOrder, Strided, Threads, gemm_strided};
+use super::flex::{f32_data, on_flex_f32_with};
 use super::simd::vectorised;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -775,8 +774,9 @@ mod tests {
             .unwrap()
             .install(|| few_rows_product(m, n, k, Some(&b), &x, &w));
         assert_eq!(pooled, single);
-        let baseline =
-            crate::model::simd::baseline_only(|| few_rows_product(m, n, k, Some(&b), &x, &w));
+        let baseline = crate::model::kernels::simd::baseline_only(|| {
+            few_rows_product(m, n, k, Some(&b), &x, &w)
+        });
         assert_eq!(pooled, baseline);
         for r in 0..m {
             for c in 0..n {

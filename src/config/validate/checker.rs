@@ -1,0 +1,46 @@
+//! The validator's collector: each check adds `(key, problem)` where it fails, in the order
+//! the checks run.
+
+pub(super) struct Checker {
+    pub(super) problems: Vec<(String, String)>,
+}
+
+impl Checker {
+    pub(super) fn check(&mut self, ok: bool, key: &str, message: impl FnOnce() -> String) {
+        if !ok {
+            self.problems.push((key.to_string(), message()));
+        }
+    }
+
+    pub(super) fn at_least<T: PartialOrd + std::fmt::Display + Copy>(
+        &mut self,
+        key: &str,
+        v: T,
+        min: T,
+    ) {
+        self.check(v >= min, key, || {
+            format!("must be at least {min} (got {v})")
+        });
+    }
+
+    pub(super) fn positive(&mut self, key: &str, v: f64) {
+        self.check(v.is_finite() && v > 0.0, key, || {
+            format!("must be a positive number (got {v})")
+        });
+    }
+
+    pub(super) fn non_negative(&mut self, key: &str, v: f64) {
+        self.check(v.is_finite() && v >= 0.0, key, || {
+            format!("must be zero or positive (got {v})")
+        });
+    }
+
+    /// `lo <= v <= hi` (or `< hi` when `hi_open`).
+    pub(super) fn in_range(&mut self, key: &str, v: f64, lo: f64, hi: f64, hi_open: bool) {
+        let ok = v >= lo && if hi_open { v < hi } else { v <= hi };
+        let close = if hi_open { ')' } else { ']' };
+        self.check(ok, key, || {
+            format!("must be in [{lo}, {hi}{close} (got {v})")
+        });
+    }
+}
