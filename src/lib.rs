@@ -21,6 +21,7 @@ pub mod model;
 pub mod objects;
 pub mod plot;
 pub mod replay;
+pub mod signals;
 pub mod train;
 pub mod video;
 

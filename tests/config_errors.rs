@@ -184,3 +184,30 @@ fn bad_device_is_a_usage_error() {
         run.stderr
     );
 }
+
+/// Counts that would make a command report nothing as a figure are refused before it starts.
+#[test]
+fn zero_episodes_or_repetitions_are_usage_errors() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    for args in [
+        &["eval", "--checkpoint", "nowhere", "--episodes", "0"][..],
+        &["bench", "world-model", "--reps", "0"],
+        &["bench", "train-step", "--reps", "0"],
+        &[
+            "bench",
+            "extractor",
+            "--config",
+            "toy/catch.toml",
+            "--frames",
+            "0",
+        ],
+    ] {
+        let run = octorm_in(root, args);
+        assert_eq!(run.code, 2, "{args:?}: {}", run.stderr);
+        assert!(
+            run.stderr.contains("0 is not in 1.."),
+            "{args:?}: {}",
+            run.stderr
+        );
+    }
+}

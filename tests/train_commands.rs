@@ -123,7 +123,6 @@ fn train_resume_eval() {
         "{}",
         run.stderr
     );
-
     // Eval reads the checkpoint back and writes eval.json and the video.
     let gif = dir.path().join("eval.gif");
     let run = octorm(&[
@@ -188,6 +187,28 @@ fn train_resume_eval() {
         "no HNS for the toy game"
     );
     assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+    // Nor may a resume shorten the run.
+    let run = resume(rd, "train.total_steps=350");
+    assert_ne!(run.code, 0);
+    assert!(run.stderr.contains("is below the run's"), "{}", run.stderr);
+    // A hand edit of config.toml is named and not applied; the file then says what the
+    // resume trained with.
+    let config = run_dir.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    assert!(text.contains("total_steps = 400"), "{text}");
+    std::fs::write(&config, text.replace("log_every = 10", "log_every = 11")).unwrap();
+    let run = resume(rd, "train.total_steps=450");
+    ok(&run);
+    assert!(
+        run.stderr.contains("differ from the run's recorded config"),
+        "{}",
+        run.stderr
+    );
+    let text = std::fs::read_to_string(&config).unwrap();
+    assert!(
+        text.contains("log_every = 10") && text.contains("total_steps = 450"),
+        "{text}"
+    );
 }
 
 /// The metrics lines of a run that do not measure time.
@@ -539,6 +560,18 @@ fn sigkill_during_a_checkpoint_keeps_the_previous_one() {
         "{}",
         run.stdout
     );
+    // The lines written after step 150 before the kill are not there twice.
+    let m = metrics(&run_dir);
+    let mut seen = std::collections::BTreeSet::new();
+    for v in &m {
+        let key = match v["kind"].as_str().unwrap() {
+            "episode" => format!("episode {}", v["episode/index"]),
+            kind => format!("{kind} at {}", v["step"]),
+        };
+        assert!(seen.insert(key.clone()), "{key} twice in metrics.jsonl");
+    }
+    let log = std::fs::read_to_string(run_dir.join("train.log")).unwrap();
+    assert!(log.contains("lines of metrics.jsonl after it"), "{log}");
 }
 
 #[test]
@@ -869,4 +902,168 @@ fn the_schedule_counts_updates_and_imaginations() {
         assert_eq!(last["step"], 300);
         assert_eq!(last["train/imaginations"], imaginations as f64);
     }
+}
+
+/// Two seeds started at once with the default run directory get a directory each.
+#[test]
+fn runs_started_together_never_share_a_run_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = format!("logging.run_root={}", dir.path().display());
+    let children: Vec<_> = ["0", "0", "1"]
+        .iter()
+        .map(|seed| {
+            let seed = format!("train.seed={seed}");
+            let mut args = vec![
+                "train",
+                "--config",
+                "toy/catch.toml",
+                "--device",
+                "flex",
+                "--set",
+                "train.total_steps=10",
+                "--set",
+                &root,
+                "--set",
+                &seed,
+            ];
+            args.extend_from_slice(common::TINY_TOY);
+            Command::new(env!("CARGO_BIN_EXE_octorm"))
+                .args(&args)
+                .current_dir(env!("CARGO_MANIFEST_DIR"))
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for child in children {
+        let out = child.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let mut names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().join("config.toml").is_file())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 3, "{names:?}");
+    assert_eq!(
+        names.iter().filter(|n| n.starts_with("catch-s0-")).count(),
+        2
+    );
+    assert_eq!(
+        names.iter().filter(|n| n.starts_with("catch-s1-")).count(),
+        1
+    );
+}
+
+/// Starts `octorm train` on the tiny toy model with `extra` settings, stdout and stderr piped.
+fn spawn_train(run_dir: &Path, extra: &[&str]) -> std::process::Child {
+    let mut args = train_args(run_dir.to_str().unwrap(), "train.total_steps=100000");
+    args.extend_from_slice(&["--set", "train.checkpoint_every=100000"]);
+    args.extend_from_slice(extra);
+    Command::new(env!("CARGO_BIN_EXE_octorm"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn send(signal: &str, child: &std::process::Child) {
+    let status = Command::new("kill")
+        .args([signal, &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+/// The checkpoint `latest` names, which must be whole (its meta.json read back).
+fn latest_meta(run_dir: &Path) -> serde_json::Value {
+    let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
+    let meta = run_dir
+        .join("checkpoints")
+        .join(latest.trim())
+        .join("meta.json");
+    serde_json::from_str(&std::fs::read_to_string(meta).unwrap()).unwrap()
+}
+
+#[test]
+fn sigterm_checkpoints_and_exits_143() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let child = spawn_train(&run_dir, &[]);
+    let metrics = run_dir.join("metrics.jsonl");
+    let deadline = Instant::now() + Duration::from_secs(240);
+    while !std::fs::read_to_string(&metrics).is_ok_and(|m| m.contains("\"episode\"")) {
+        assert!(Instant::now() < deadline, "no episode ended");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    send("-TERM", &child);
+    let out = child.wait_with_output().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_eq!(out.status.code(), Some(143), "{stdout}\n{stderr}");
+    assert!(stderr.contains("stopping after this step"), "{stderr}");
+    assert!(stdout.contains("interrupted after"), "{stdout}");
+    assert!(latest_meta(&run_dir)["env_steps"].as_u64().unwrap() > 0);
+}
+
+/// With a large train ratio one env step owes a long burst of train steps; a signal inside it
+/// is seen at the next train step, and the steps not taken stay owed in the checkpoint.
+#[test]
+fn a_signal_inside_a_burst_of_train_steps_stops_at_the_next_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let child = spawn_train(&run_dir, &["--set", "train.train_ratio=500"]);
+    let metrics = run_dir.join("metrics.jsonl");
+    let deadline = Instant::now() + Duration::from_secs(240);
+    while !std::fs::read_to_string(&metrics).is_ok_and(|m| m.contains("\"train\"")) {
+        assert!(Instant::now() < deadline, "training never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let sent = Instant::now();
+    send("-INT", &child);
+    let out = child.wait_with_output().unwrap();
+    let took = sent.elapsed();
+    assert_eq!(out.status.code(), Some(130));
+    // The burst is 500 train steps; the stop came within a few.
+    assert!(took < Duration::from_secs(60), "{took:?}");
+    let meta = latest_meta(&run_dir);
+    let (trained, debt) = (
+        meta["train_steps"].as_u64().unwrap(),
+        meta["train_debt"].as_f64().unwrap(),
+    );
+    assert!(
+        trained < 500 && debt >= 1.0,
+        "{trained} steps taken, {debt} owed"
+    );
+}
+
+/// A signal while the models are still being built is seen as the loop starts: a checkpoint of
+/// step 0 is written, which evaluates.
+#[test]
+fn a_signal_during_start_up_still_leaves_a_checkpoint() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    let mut child = spawn_train(&run_dir, &[]);
+    let mut stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut first = String::new();
+    stdout.read_line(&mut first).unwrap();
+    assert!(first.starts_with("training on"), "{first}");
+    send("-INT", &child);
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130));
+    let steps = latest_meta(&run_dir)["env_steps"].as_u64().unwrap();
+    assert!(steps <= 1, "{steps}");
+    ok(&eval_one(&run_dir));
 }

@@ -7,6 +7,11 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use std::process::ExitCode;
 
+/// A count that must be at least 1: a median of nothing would be reported as a figure.
+fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(1..)
+}
+
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// A world-model gradient step and a 512 x 16 imagination (context 4), in ms per part.
@@ -25,8 +30,8 @@ pub struct WorldModelBenchArgs {
     /// target-both-k2, or all.
     #[arg(default_value = "small")]
     pub cases: Vec<String>,
-    /// Timed repetitions per part (the median is reported).
-    #[arg(long, default_value_t = 3)]
+    /// Timed repetitions per part (the median is reported; at least 1).
+    #[arg(long, default_value_t = 3, value_parser = at_least_one())]
     pub reps: usize,
     /// Untimed repetitions first.
     #[arg(long, default_value_t = 1)]
@@ -43,8 +48,8 @@ pub struct WorldModelBenchArgs {
 pub struct ExtractorBenchArgs {
     #[command(flatten)]
     pub config: ConfigArgs,
-    /// Timed frames (one episode's worth of steady state after the warm-up).
-    #[arg(long, default_value_t = 60)]
+    /// Timed frames (one episode's worth of steady state after the warm-up; at least 1).
+    #[arg(long, default_value_t = 60, value_parser = at_least_one())]
     pub frames: usize,
     /// Untimed frames first (working memory fills in 5 x 4 = 20 frames for Cutie).
     #[arg(long, default_value_t = 20)]
@@ -60,8 +65,9 @@ pub struct TrainStepBenchArgs {
     /// but small).
     #[arg(default_value = "cpu-both-k2")]
     pub cases: Vec<String>,
-    /// Timed schedule cycles (imagine_every train steps each; the median is reported).
-    #[arg(long, default_value_t = 2)]
+    /// Timed schedule cycles (imagine_every train steps each; the median is reported; at least
+    /// 1).
+    #[arg(long, default_value_t = 2, value_parser = at_least_one())]
     pub reps: usize,
     /// Untimed cycles first.
     #[arg(long, default_value_t = 1)]

@@ -2,7 +2,9 @@
 //! histogram of the returns, eval-returns.png, beside the checkpoint).
 
 use crate::device::DeviceChoice;
-use crate::train::evaluate::{EvalSettings, TrainedPolicy, evaluate};
+use crate::signals;
+use crate::train::evaluate::{EvalEvent, EvalSettings, TrainedPolicy, evaluate};
+use anyhow::Context;
 use clap::Args;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,8 +14,8 @@ pub struct EvalArgs {
     /// A checkpoint directory, or a run directory (its latest checkpoint).
     #[arg(long, value_name = "PATH")]
     pub checkpoint: PathBuf,
-    /// Episodes to play (default: the config's eval.episodes).
-    #[arg(long)]
+    /// Episodes to play, at least 1 (default: the config's eval.episodes).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub episodes: Option<u32>,
     /// Seed of the first episode (default: the config's eval.seed).
     #[arg(long)]
@@ -33,10 +35,12 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
+    signals::install("\noctorm: stopping after this step (a second signal stops at once)\n")
+        .context("cannot install the SIGINT and SIGTERM handlers")?;
     let policy = TrainedPolicy::load(&args.checkpoint, &args.device)?;
     let eval = &policy.config.eval;
     let settings = EvalSettings {
-        episodes: args.episodes.unwrap_or(eval.episodes).max(1),
+        episodes: args.episodes.unwrap_or(eval.episodes),
         seed: args.seed.unwrap_or(eval.seed),
         greedy: args.greedy || (eval.greedy && !args.sampled),
         video: args.video.clone(),
@@ -51,9 +55,30 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
             "sampled actions"
         }
     );
-    let report = evaluate(&policy, &settings, |ep, ret, len| {
-        println!("episode {}: return {ret} ({len} steps)", ep + 1);
+    let report = evaluate(&policy, &settings, |event| match event {
+        EvalEvent::Progress {
+            episode,
+            steps,
+            ret,
+        } => println!(
+            "episode {}: {steps} steps so far, return {ret}",
+            episode + 1
+        ),
+        EvalEvent::Episode {
+            episode,
+            ret,
+            steps,
+        } => println!("episode {}: return {ret} ({steps} steps)", episode + 1),
     })?;
+    if report.interrupted {
+        println!(
+            "interrupted after {} of {} episodes; eval.json is not written (a score needs every episode)",
+            report.returns.len(),
+            settings.episodes
+        );
+        let signal = signals::received().unwrap_or(signals::SIGINT);
+        return Ok(ExitCode::from(signals::exit_code(signal)));
+    }
     println!(
         "mean return {:.2} ± {:.2} over {} episodes",
         report.mean,

@@ -200,16 +200,20 @@ pub fn plan(args: &HkBridgeArgs) -> anyhow::Result<Plan> {
 }
 
 pub fn run(args: HkBridgeArgs) -> anyhow::Result<ExitCode> {
+    // A build without the game side says so before it asks for anything else (`--log`).
+    if !cfg!(feature = "bridge") {
+        bail!(NO_BRIDGE);
+    }
     let plan = plan(&args)?;
     serve(plan)
 }
 
+const NO_BRIDGE: &str = "this octorm was built without the `bridge` feature (window capture and \
+     key events); build the game side with `cargo build --release --features bridge`";
+
 #[cfg(not(feature = "bridge"))]
 fn serve(_plan: Plan) -> anyhow::Result<ExitCode> {
-    bail!(
-        "this octorm was built without the `bridge` feature (window capture and key events); \
-         build the game side with `cargo build --release --features bridge`"
-    )
+    bail!(NO_BRIDGE)
 }
 
 #[cfg(feature = "bridge")]

@@ -2,6 +2,7 @@
 
 use crate::config::{self, Progress};
 use crate::device::DeviceChoice;
+use crate::signals;
 use crate::train::resume::RunConfig;
 use crate::train::{self, TrainOptions};
 use anyhow::Context;
@@ -10,7 +11,7 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
@@ -24,7 +25,8 @@ pub struct TrainArgs {
     /// Device: auto, flex, cuda, cuda:N, wgpu, wgpu:gpu or wgpu:cpu (see `octorm devices`).
     #[arg(long, default_value = "auto")]
     pub device: DeviceChoice,
-    /// Run directory (default: `<logging.run_root>/<config name>-<timestamp>`).
+    /// Run directory (default: `<logging.run_root>/<config name>-s<seed>-<timestamp>`, with
+    /// `-2`, `-3`, ... where another run took that name).
     #[arg(long, value_name = "DIR", conflicts_with = "resume")]
     pub run_dir: Option<PathBuf>,
     /// Continue the run in this directory from its latest checkpoint (with
@@ -51,13 +53,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         .open_with_adapter()
         .with_context(|| format!("cannot open device `{}`", args.device))?;
     config.objects.onnx.gpu_device = Some(args.device.is_gpu());
-    let interrupted = Arc::new(AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        // A second Ctrl-C while the checkpoint is written is left to the default handler's
-        // successor: the flag is already set, so the loop stops at its next step regardless.
-        let _ = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst));
-    }
+    signals::install(
+        "\noctorm: stopping after this step and writing a checkpoint (a second signal stops at once, keeping the previous checkpoint)\n",
+    )
+    .context("cannot install the SIGINT and SIGTERM handlers")?;
     let opts = TrainOptions {
         device,
         device_name: args.device.describe(adapter.as_ref()),
@@ -70,7 +69,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
             Progress::Auto => std::io::stdout().is_terminal(),
         },
         inject_nan_at: args.inject_nan_at,
-        interrupted,
+        interrupted: Arc::new(AtomicBool::new(false)),
     };
     println!(
         "training on {} for {} env steps (train ratio {}, {} world model)",
@@ -93,7 +92,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
     if let Some(c) = &summary.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    Ok(ExitCode::from(if summary.interrupted { 130 } else { 0 }))
+    Ok(ExitCode::from(
+        match (summary.interrupted, signals::received()) {
+            (false, _) => 0,
+            (true, signal) => signals::exit_code(signal.unwrap_or(signals::SIGINT)),
+        },
+    ))
 }
 
 /// The world model as the start-up line names it.

@@ -450,6 +450,11 @@ pub struct Bin {
     pub count: usize,
 }
 
+/// The largest magnitude a plot's axis spans: with values near the largest float, the span and
+/// its margins overflowed to infinity and plotters looked for ticks forever. Values beyond it
+/// are drawn off the chart.
+pub const AXIS_LIMIT: f64 = f64::MAX / 8.0;
+
 /// Histogram bars over `values`. Returns are often whole numbers (Atari scores, catches minus
 /// misses): then one bar per whole number, centred on it, while they span at most 40;
 /// otherwise about the square root of the count of equal bars (5 to 30).
@@ -458,8 +463,17 @@ pub fn histogram_bins(values: &[f64]) -> Vec<Bin> {
     if values.is_empty() {
         return Vec::new();
     }
-    let min = values.iter().copied().fold(f64::INFINITY, f64::min);
-    let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    // Clamped so that `max - min` stays finite (values near the largest float).
+    let min = values
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min)
+        .max(-AXIS_LIMIT);
+    let max = values
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max)
+        .min(AXIS_LIMIT);
     let (start, width, n) = if values.iter().all(|v| v.fract() == 0.0) && max - min <= 40.0 {
         (min - 0.5, 1.0, (max - min) as usize + 1)
     } else if max > min {

@@ -1,7 +1,7 @@
 //! The sheets, drawn by plotters into an RGB buffer and written as PNG by `image` (plotters'
 //! own encoder would bring a second `image` version).
 
-use super::data::{Curve, Overlays, PlotError, Series, histogram_bins};
+use super::data::{AXIS_LIMIT, Curve, Overlays, PlotError, Series, histogram_bins};
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
@@ -398,6 +398,7 @@ fn ranges(curves: &[Curve], extra: &[(f64, f64, f64)]) -> (Range<f64>, Range<f64
     if lo > hi {
         (lo, hi) = (0.0, 1.0);
     }
+    let (lo, hi) = (lo.max(-AXIS_LIMIT), hi.min(AXIS_LIMIT));
     let pad = if hi > lo {
         (hi - lo) * 0.05
     } else {
@@ -457,6 +458,20 @@ mod tests {
         assert_eq!(value_label(1234.0), "1234");
         assert_eq!(value_label(0.0001), "1.0e-4");
         assert_eq!(value_label(2.0), "2");
+    }
+
+    #[test]
+    fn values_near_the_largest_float_plot_in_finite_ranges() {
+        let curve = Curve::Run {
+            raw: vec![(1.0, f64::MAX), (2.0, -f64::MAX)],
+            smooth: vec![],
+        };
+        let (x, y) = ranges(&[curve], &[]);
+        assert!(x.end.is_finite() && y.start.is_finite() && y.end.is_finite());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("h.png");
+        return_histogram(&[f64::MAX, -f64::MAX, 0.0], "huge", &path).unwrap();
+        assert!(path.is_file());
     }
 
     #[test]

@@ -534,8 +534,14 @@ pub fn save_weights<M: Module + ModuleSnapshot>(
     // uses; `valid()` folds the pending update in (the statistics are shared, so `module` sees
     // it).
     let _ = module.valid();
+    // One metadata key: burn's default three sit in a hash map, written in a different order
+    // at each save, so the same weights made files with different bytes (and checksums).
+    let mut store = SafetensorsStore::from_file(path)
+        .overwrite(true)
+        .clear_metadata()
+        .metadata("format", "safetensors");
     module
-        .save_into(&mut SafetensorsStore::from_file(path).overwrite(true))
+        .save_into(&mut store)
         .map_err(|e| CheckpointError::Corrupt {
             path: path.to_path_buf(),
             why: e.to_string(),
@@ -600,6 +606,22 @@ mod tests {
     use crate::model::config::ModuleSelection;
     use crate::model::world_model::tests::{max_abs_diff, random_batch, tiny_config};
     use burn::tensor::{Device, Distribution, Tensor};
+
+    #[test]
+    fn the_same_weights_save_to_the_same_bytes() {
+        let device = Device::flex();
+        device.seed(4);
+        let model = tiny_config(ModuleSelection::Both).init(&device);
+        let dir = tempfile::tempdir().unwrap();
+        let files: Vec<Vec<u8>> = (0..4)
+            .map(|i| {
+                let path = dir.path().join(format!("wm-{i}.safetensors"));
+                save_weights(&model, &path).unwrap();
+                std::fs::read(&path).unwrap()
+            })
+            .collect();
+        assert!(files.iter().all(|f| f == &files[0]));
+    }
 
     #[test]
     fn a_trained_model_saved_and_loaded_encodes_and_predicts_the_same() {

@@ -81,14 +81,29 @@ pub struct EvalReport {
     pub std: f64,
     /// `(mean - random) / (human - random)` for an Atari 100k game.
     pub human_normalised: Option<f64>,
+    /// SIGINT or SIGTERM stopped it: `returns` holds the episodes that ended before.
+    pub interrupted: bool,
 }
 
+/// What [`evaluate`] reports while it plays.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum EvalEvent {
+    /// Every [`PROGRESS_EVERY`] steps of an episode (a Pong episode is minutes on a CPU).
+    Progress { episode: u32, steps: u64, ret: f64 },
+    /// An episode ended.
+    Episode { episode: u32, ret: f64, steps: u64 },
+}
+
+/// Steps between two [`EvalEvent::Progress`] reports.
+pub const PROGRESS_EVERY: u64 = 1000;
+
 /// Plays `settings.episodes` full episodes (a life loss goes on; game over or the time limit
-/// ends one), calling `on_episode(index, return, length)` after each.
+/// ends one), telling `report` how it goes. SIGINT or SIGTERM, where the caller installed
+/// [`crate::signals`], stops it at the next step.
 pub fn evaluate(
     policy: &TrainedPolicy,
     settings: &EvalSettings,
-    mut on_episode: impl FnMut(u32, f64, u64),
+    mut report: impl FnMut(EvalEvent),
 ) -> anyhow::Result<EvalReport> {
     let cfg = &policy.config;
     let mut env = env::make(&cfg.env).context("cannot build the environment")?;
@@ -104,7 +119,8 @@ pub fn evaluate(
         greedy: settings.greedy,
     };
     let mut returns = Vec::new();
-    for ep in 0..settings.episodes.max(1) {
+    let mut interrupted = false;
+    'episodes: for ep in 0..settings.episodes.max(1) {
         let mut frame = env.reset(Some(seed.wrapping_add(u64::from(ep))))?.frame;
         player.begin_episode();
         // The latents are samples from the device's stream: seeded per episode, the same
@@ -112,6 +128,10 @@ pub fn evaluate(
         policy.device.seed(device_seed(seed, u64::from(ep)));
         let (mut ret, mut len) = (0f64, 0u64);
         loop {
+            if crate::signals::received().is_some() {
+                interrupted = true;
+                break 'episodes;
+            }
             let (_, action) = player.act(
                 &frame,
                 &policy.world_model,
@@ -136,11 +156,22 @@ pub fn evaluate(
             if step.terminated || step.truncated {
                 break;
             }
+            if len.is_multiple_of(PROGRESS_EVERY) {
+                report(EvalEvent::Progress {
+                    episode: ep,
+                    steps: len,
+                    ret,
+                });
+            }
         }
-        on_episode(ep, ret, len);
+        report(EvalEvent::Episode {
+            episode: ep,
+            ret,
+            steps: len,
+        });
         returns.push(ret);
     }
-    let n = returns.len() as f64;
+    let n = returns.len().max(1) as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
     let human_normalised = (cfg.env.kind == EnvKind::Atari)
@@ -152,6 +183,7 @@ pub fn evaluate(
         mean,
         std,
         human_normalised,
+        interrupted,
     })
 }
 

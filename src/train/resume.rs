@@ -3,8 +3,8 @@
 //! A new run trains with its config file and `--set` overrides, the world model's backbone
 //! resolved so that the run's `config.toml` says which model it trains. A resumed run trains
 //! exactly as it started, with the config its checkpoint records: the only override it takes is
-//! `train.total_steps` (to extend it), and its checkpoint must have been trained with the config
-//! the run recorded.
+//! `train.total_steps`, to extend it (never to shorten it), and its checkpoint must have been
+//! trained with the config the run recorded.
 
 use super::checkpoint::{self, Meta};
 use crate::config::{self, Backbone, Config};
@@ -54,6 +54,17 @@ impl RunConfig {
         if same != original {
             bail!(
                 "--resume continues a run with its own config; only --set train.total_steps=N (to extend it) may be given"
+            );
+        }
+        // Fewer steps than the run has, or had planned, would end it at once or cut it short
+        // without saying so.
+        let total = extended.train.total_steps;
+        if total < original.train.total_steps.max(meta.env_steps) {
+            bail!(
+                "--resume continues a run: train.total_steps={total} is below the run's {} (its checkpoint {} is at env step {}); give at least that many steps",
+                original.train.total_steps,
+                ckpt.display(),
+                meta.env_steps
             );
         }
         // A run from before the key trains on with the backbone its checkpoint holds.

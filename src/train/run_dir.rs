@@ -56,20 +56,87 @@ pub fn timestamp() -> String {
     )
 }
 
+/// Claims a new directory under `root` for a run named `base`: `root/base`, or where another
+/// run took that already (two seeds started in the same second), `root/base-2`, `base-3`, ...
+/// Each name is claimed by creating the directory, which only one process can do, so runs
+/// started together never share one.
+pub fn claim_new(root: &Path, base: &str) -> Result<PathBuf, RunDirError> {
+    std::fs::create_dir_all(root).map_err(io_err(root, "cannot create"))?;
+    for n in 1u32.. {
+        let path = if n == 1 {
+            root.join(base)
+        } else {
+            root.join(format!("{base}-{n}"))
+        };
+        match std::fs::create_dir(&path) {
+            Ok(()) => return Ok(path),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(io_err(&path, "cannot create")(e)),
+        }
+    }
+    unreachable!("some suffix is free")
+}
+
+/// Drops the lines of `run`'s `metrics.jsonl` after env step `step` (those a run wrote after
+/// its last checkpoint before it was killed, which its resume writes again) and a torn last
+/// line; returns how many lines went. The file is replaced whole, by a rename, so a crash here
+/// leaves either file.
+pub fn truncate_metrics(run: &Path, step: u64) -> Result<usize, RunDirError> {
+    let path = run.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(0);
+    };
+    let mut kept = String::with_capacity(text.len());
+    let mut dropped = 0;
+    for line in text.split_inclusive('\n') {
+        let torn = !line.ends_with('\n');
+        let later = serde_json::from_str::<Value>(line.trim_end())
+            .ok()
+            .and_then(|v| v.get("step").and_then(Value::as_u64))
+            .is_some_and(|s| s > step);
+        if torn || later {
+            dropped += 1;
+        } else {
+            kept.push_str(line);
+        }
+    }
+    if dropped > 0 {
+        write_replacing(&path, &kept).map_err(io_err(run, "cannot rewrite metrics.jsonl"))?;
+    }
+    Ok(dropped)
+}
+
+/// Writes `text` to `path` through a temporary file and a rename.
+fn write_replacing(path: &Path, text: &str) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
 impl RunDir {
     /// Creates a new run directory (failing if it already holds a run) and writes the resolved
-    /// config into it.
+    /// config into it. The config file is created only if absent, so of two runs given the same
+    /// directory at once one fails instead of both writing into it.
     pub fn create(path: &Path, resolved_config: &str) -> Result<Self, RunDirError> {
+        let taken = || RunDirError {
+            path: path.to_path_buf(),
+            what: "already holds a run; use --resume to continue it, or another --run-dir".into(),
+            source: None,
+        };
         if path.join("config.toml").exists() {
-            return Err(RunDirError {
-                path: path.to_path_buf(),
-                what: "already holds a run; use --resume to continue it, or another --run-dir"
-                    .into(),
-                source: None,
-            });
+            return Err(taken());
         }
         std::fs::create_dir_all(path.join("checkpoints")).map_err(io_err(path, "cannot create"))?;
-        std::fs::write(path.join("config.toml"), resolved_config)
+        let mut file = match OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path.join("config.toml"))
+        {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => return Err(taken()),
+            Err(e) => return Err(io_err(path, "cannot write config.toml")(e)),
+        };
+        file.write_all(resolved_config.as_bytes())
             .map_err(io_err(path, "cannot write config.toml"))?;
         Self::open(path)
     }
@@ -94,6 +161,12 @@ impl RunDir {
             metrics: append("metrics.jsonl")?,
             log,
         })
+    }
+
+    /// Replaces the run's `config.toml` with `resolved`, the config a resume trains with.
+    pub fn rewrite_config(&self, resolved: &str) -> Result<(), RunDirError> {
+        write_replacing(&self.path.join("config.toml"), resolved)
+            .map_err(io_err(&self.path, "cannot rewrite config.toml"))
     }
 
     pub fn checkpoints(&self) -> PathBuf {
@@ -159,5 +232,45 @@ mod tests {
         assert!(v["bad"].is_null());
         assert!(RunDir::create(&run, "x = 1").is_err());
         assert_eq!(timestamp().len(), 15);
+    }
+
+    #[test]
+    fn metrics_after_the_checkpoint_and_a_torn_line_are_dropped() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path();
+        let lines = [
+            r#"{"step":100,"kind":"episode"}"#,
+            r#"{"step":150,"kind":"train"}"#,
+            r#"{"step":151,"kind":"episode"}"#,
+            r#"{"step":190,"kind":"train"}"#,
+        ];
+        let text = format!("{}\n{}", lines.join("\n"), r#"{"step":20"#);
+        std::fs::write(run.join("metrics.jsonl"), text).unwrap();
+        assert_eq!(truncate_metrics(run, 150).unwrap(), 3);
+        let kept = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        assert_eq!(kept, format!("{}\n{}\n", lines[0], lines[1]));
+        assert_eq!(truncate_metrics(run, 150).unwrap(), 0);
+        assert_eq!(truncate_metrics(&run.join("none"), 0).unwrap(), 0);
+    }
+
+    #[test]
+    fn runs_claiming_one_name_at_once_get_a_directory_each() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("runs");
+        let claimed: Vec<PathBuf> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..8)
+                .map(|_| s.spawn(|| claim_new(&root, "catch-s0-20261224-101500").unwrap()))
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let mut names: Vec<String> = claimed
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), 8, "{names:?}");
+        assert!(names.contains(&"catch-s0-20261224-101500".to_string()));
+        assert!(names.contains(&"catch-s0-20261224-101500-8".to_string()));
     }
 }

@@ -39,7 +39,8 @@ pub struct TrainOptions {
     pub device: Device,
     /// The device as train.log names it (`DeviceChoice::describe`: the wgpu adapter included).
     pub device_name: String,
-    /// Where the run goes; a new `<run_root>/<name>-<timestamp>/` when `None`.
+    /// Where the run goes; a new `<run_root>/<name>-s<seed>-<timestamp>/` when `None` (with
+    /// `-2`, `-3`, ... where another run took that name).
     pub run_dir: Option<PathBuf>,
     /// Continue the run in this directory.
     pub resume: Option<PathBuf>,
@@ -49,7 +50,8 @@ pub struct TrainOptions {
     /// Test hook: poison the reward of the world-model batch at this train step, so the NaN
     /// guard is exercised through the real loss.
     pub inject_nan_at: Option<u64>,
-    /// Set from a Ctrl-C handler: checkpoint and stop.
+    /// Set to stop the run (as SIGINT and SIGTERM do): it checkpoints and stops at its next env
+    /// step or train step.
     pub interrupted: Arc<AtomicBool>,
 }
 
@@ -75,7 +77,7 @@ pub fn train(
     let mut run = Trainer::start_or_resume(config, resolved_toml, opts)?;
     let mut interrupted = false;
     while run.meta.env_steps < t.total_steps {
-        if opts.interrupted.load(Ordering::SeqCst) {
+        if stop_requested(opts) {
             interrupted = true;
             break;
         }
@@ -92,6 +94,12 @@ pub fn train(
         run.report_progress();
     }
     run.finish(interrupted)
+}
+
+/// Whether the run should stop: `opts.interrupted` was set, or SIGINT or SIGTERM arrived
+/// ([`crate::signals`]).
+fn stop_requested(opts: &TrainOptions) -> bool {
+    opts.interrupted.load(Ordering::SeqCst) || crate::signals::received().is_some()
 }
 
 /// What the training loop holds and changes between two env steps.
@@ -201,7 +209,12 @@ impl<'a> Trainer<'a> {
 
         let restored = match &opts.resume {
             Some(resume) => resume_from(resume, resolved_toml, &opts.device, replay_cfg)?,
-            None => fresh(config, resolved_toml, opts, &wm_cfg, agent_cfg, replay_cfg),
+            None => fresh(config, resolved_toml, opts, &wm_cfg, agent_cfg, replay_cfg)?,
+        };
+        let resumed_at = opts.resume.as_ref().map(|_| restored.meta.env_steps);
+        let dropped = match resumed_at {
+            Some(step) => run_dir::truncate_metrics(&restored.run_path, step)?,
+            None => 0,
         };
         let mut rd = if opts.resume.is_some() {
             RunDir::open(&restored.run_path)?
@@ -226,6 +239,14 @@ impl<'a> Trainer<'a> {
             wm_cfg.feature_dim(),
             opts.device_name
         ));
+        if let Some(step) = resumed_at {
+            if dropped > 0 {
+                rd.log(&format!(
+                    "resume at step {step}: {dropped} lines of metrics.jsonl after it (written after its checkpoint) dropped; they are written again"
+                ));
+            }
+            rewrite_run_config(&mut rd, config, resolved_toml)?;
+        }
 
         let Restored {
             wm,
@@ -250,12 +271,7 @@ impl<'a> Trainer<'a> {
         )?;
         let bar = opts.progress_bar.then(|| {
             let b = indicatif::ProgressBar::new(t.total_steps);
-            b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{bar:30} {pos}/{len} env steps  {per_sec}  eta {eta}  {msg}",
-                )
-                .expect("valid template"),
-            );
+            b.set_style(progress_style(t.warmup_steps.max(t.batch_length as u64)));
             b.set_position(meta.env_steps);
             b
         });
@@ -372,7 +388,13 @@ impl<'a> Trainer<'a> {
         let config = self.config;
         let t = &config.train;
         let owed = owed_train_steps(&mut self.meta.train_debt, warm, t.train_ratio);
-        for _ in 0..owed {
+        for taken in 0..owed {
+            // A stop asked for inside a burst (a large train ratio) is seen at the next train
+            // step; the steps not taken stay owed, so the resumed run takes them.
+            if stop_requested(self.opts) {
+                self.meta.train_debt += (owed - taken) as f64;
+                break;
+            }
             let inject_nan = self.opts.inject_nan_at == Some(self.meta.train_steps);
             let (wm, report) = train_step(
                 self.wm.take().expect(HELD),
@@ -552,6 +574,37 @@ impl<'a> Trainer<'a> {
 
 const HELD: &str = "the world model is back after every train step";
 
+/// On resume: the run directory's `config.toml` rewritten with what this resume trains with
+/// (the recorded config, `train.total_steps` as extended); a file that says something else was
+/// edited by hand, and the edit is named, since a resume does not apply it.
+fn rewrite_run_config(rd: &mut RunDir, config: &Config, recorded: &str) -> anyhow::Result<()> {
+    let path = rd.path.join("config.toml");
+    let mut used = crate::config::parse(&path.display().to_string(), recorded, &[])?;
+    used.train.total_steps = config.train.total_steps;
+    used.world_model.backbone = config.world_model.backbone;
+    let on_disk = std::fs::read_to_string(&path)
+        .map_err(|e| e.to_string())
+        .and_then(|text| {
+            crate::config::parse(&path.display().to_string(), &text, &[]).map_err(|e| e.to_string())
+        });
+    let edited = match on_disk {
+        Ok(mut c) => {
+            c.train.total_steps = used.train.total_steps;
+            c.world_model.backbone = c.world_model.backbone.or(used.world_model.backbone);
+            (c != used).then(|| "its settings differ from the run's recorded config".to_string())
+        }
+        Err(why) => Some(why),
+    };
+    if let Some(why) = edited {
+        rd.warn(&format!(
+            "{}: {why}; a resume trains with the recorded config (only --set train.total_steps applies), so the file is rewritten with it",
+            path.display()
+        ));
+    }
+    rd.rewrite_config(&resume::resolved_toml(&used))?;
+    Ok(())
+}
+
 /// The state in the checkpoint `resume` resolves to, which must have been trained with
 /// `resolved_toml`.
 fn resume_from(
@@ -602,15 +655,16 @@ fn fresh(
     wm_cfg: &WorldModelConfig,
     agent_cfg: AgentConfig,
     replay_cfg: ReplayConfig,
-) -> Restored {
+) -> anyhow::Result<Restored> {
     let device = opts.device.clone().autodiff();
     let t = &config.train;
-    let run_path = opts.run_dir.clone().unwrap_or_else(|| {
-        config
-            .logging
-            .run_root
-            .join(format!("{}-{}", opts.name, run_dir::timestamp()))
-    });
+    let run_path = match &opts.run_dir {
+        Some(dir) => dir.clone(),
+        None => run_dir::claim_new(
+            &config.logging.run_root,
+            &format!("{}-s{}-{}", opts.name, t.seed, run_dir::timestamp()),
+        )?,
+    };
     // Seeded, so a run is reproducible from its config (a domain apart from the steps').
     opts.device.seed(session::device_seed(t.seed, u64::MAX));
     let wm = wm_cfg.init(&device);
@@ -625,7 +679,7 @@ fn fresh(
         agent.normalizer.clone(),
         ChaCha8Rng::seed_from_u64(t.seed),
     );
-    Restored {
+    Ok(Restored {
         wm,
         wm_optim,
         agent,
@@ -635,7 +689,7 @@ fn fresh(
         run_path,
         session: None,
         from: None,
-    }
+    })
 }
 
 /// The train steps owed after an env step: a warm step adds `train_ratio` to the debt, and
@@ -712,13 +766,35 @@ fn train_metrics(
     values
 }
 
+/// The progress bar: the rate to one decimal, and no estimate of the time left during the
+/// warm-up, whose env steps (no train steps yet) run many times faster than the rest.
+fn progress_style(warm_at: u64) -> indicatif::ProgressStyle {
+    indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps  {rate}  {eta}  {msg}")
+        .expect("valid template")
+        .with_key(
+            "rate",
+            |state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = write!(w, "{:.1} steps/s", state.per_sec());
+            },
+        )
+        .with_key(
+            "eta",
+            move |state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                let _ = if state.pos() < warm_at {
+                    write!(w, "warming up")
+                } else {
+                    write!(w, "eta {:#}", indicatif::HumanDuration(state.eta()))
+                };
+            },
+        )
+}
+
 /// The progress line's message: episodes, the mean of the last (up to 10) returns, train steps.
 fn progress_message(episodes: u64, recent: &VecDeque<f64>, train_steps: u64) -> String {
-    let mean = if recent.is_empty() {
-        f64::NAN
-    } else {
-        recent.iter().sum::<f64>() / recent.len() as f64
-    };
+    if recent.is_empty() {
+        return format!("episodes {episodes}  no episode finished yet  train steps {train_steps}");
+    }
+    let mean = recent.iter().sum::<f64>() / recent.len() as f64;
     format!(
         "episodes {episodes}  mean return (last {}) {mean:.2}  train steps {train_steps}",
         recent.len(),
@@ -1011,7 +1087,7 @@ mod tests {
         );
         assert_eq!(
             progress_message(0, &VecDeque::new(), 0),
-            "episodes 0  mean return (last 0) NaN  train steps 0"
+            "episodes 0  no episode finished yet  train steps 0"
         );
     }
 }
