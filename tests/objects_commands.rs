@@ -154,6 +154,47 @@ fn shipped_configs_find_their_annotations_from_any_directory() {
     assert!(dir.path().join("ex/extract.gif").is_file());
 }
 
+/// Without the checkout (the source tree hidden), the shipped set inside the binary is used; a
+/// config whose set exists nowhere says how to record one.
+#[test]
+fn shipped_configs_need_no_checkout_and_a_missing_set_says_how_to_record_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = common::octorm_env(
+        dir.path(),
+        &[
+            "extract",
+            "--config",
+            "atari/pong.toml",
+            "--steps",
+            "5",
+            "--out",
+            "ex",
+        ],
+        &[("OCTORM_IGNORE_SOURCE_TREE", "1")],
+    );
+    assert_eq!(run.code, 0, "stderr: {}", run.stderr);
+    assert!(dir.path().join("ex/extract.gif").is_file());
+    let run = common::octorm_env(
+        dir.path(),
+        &[
+            "extract",
+            "--config",
+            "hollow_knight/mawlek.toml",
+            "--frames",
+            ".",
+            "--out",
+            "hk",
+        ],
+        &[("OCTORM_IGNORE_SOURCE_TREE", "1")],
+    );
+    assert_ne!(run.code, 0);
+    assert!(
+        run.stderr.contains("record one with `octorm annotate"),
+        "{}",
+        run.stderr
+    );
+}
+
 #[test]
 fn a_missing_annotation_set_is_an_error_naming_the_path() {
     let dir = tempfile::tempdir().unwrap();

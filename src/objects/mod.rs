@@ -22,6 +22,7 @@ pub mod onnx;
 pub mod rules;
 pub mod sam2;
 pub mod segment;
+pub mod shipped;
 
 pub use annotation::{AnnotatedFrame, AnnotationError, AnnotationSet, Mask, ObjectsFile};
 pub use bounding_box::BoundingBox;
@@ -39,6 +40,12 @@ pub enum BuildError {
         "objects.extractor = \"builtin\" needs an annotation set: set objects.annotations = \"annotations/<domain>/<task>\" (make one with `octorm annotate`)"
     )]
     NoAnnotations,
+    #[error(
+        "cannot load the annotation set {}: {} is not in the working directory, the source tree or this binary (it ships {shipped}); record one with `octorm annotate --config CONFIG` (docs/objects.md), or point objects.annotations at one",
+        path.display(),
+        path.join("objects.toml").display()
+    )]
+    MissingAnnotations { path: PathBuf, shipped: String },
     #[error("cannot load the annotation set {}", path.display())]
     Annotations {
         path: PathBuf,
@@ -90,22 +97,33 @@ impl BuildError {
 }
 
 /// Where an annotation set path from a config points: relative paths are tried against the
-/// working directory, then against the source tree octorm was built from, so the shipped
-/// configs find the shipped annotation sets when run from elsewhere in a checkout or after
-/// `cargo install` on the same machine.
+/// working directory, then against the source tree octorm was built from, then among the sets
+/// shipped in the binary ([`shipped`]), so the shipped configs find their sets from anywhere,
+/// after `cargo install` too.
 pub fn resolve_annotations(path: &Path) -> PathBuf {
-    resolve_path(path)
+    let found = resolve_path(path);
+    if found.exists() || path.is_absolute() {
+        return found;
+    }
+    match shipped::materialise(path) {
+        Ok(Some(dir)) => dir,
+        Ok(None) => found,
+        Err(e) => {
+            tracing::warn!("{e}");
+            found
+        }
+    }
 }
 
-/// Resolves a config path the way [`resolve_annotations`] does (working directory, then the
-/// source tree).
+/// Resolves a config path: the working directory, then the source tree octorm was built from
+/// (unless `OCTORM_IGNORE_SOURCE_TREE` is set, as when testing a binary without its checkout).
 pub fn resolve_path(path: &Path) -> PathBuf {
     if path.is_absolute() || path.exists() {
         return path.to_path_buf();
     }
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join(path);
-    if shipped.exists() {
-        shipped
+    let in_tree = Path::new(env!("CARGO_MANIFEST_DIR")).join(path);
+    if std::env::var_os("OCTORM_IGNORE_SOURCE_TREE").is_none() && in_tree.exists() {
+        in_tree
     } else {
         path.to_path_buf()
     }
@@ -160,7 +178,14 @@ pub fn load_for(section: &ObjectsSection) -> Result<AnnotationSet, BuildError> {
         .annotations
         .as_deref()
         .ok_or(BuildError::NoAnnotations)?;
-    let path = resolve_annotations(path);
+    let given = path;
+    let path = resolve_annotations(given);
+    if !path.exists() {
+        return Err(BuildError::MissingAnnotations {
+            path: given.to_path_buf(),
+            shipped: shipped::shipped_sets().join(", "),
+        });
+    }
     let set = AnnotationSet::load(&path).map_err(|source| BuildError::Annotations {
         path: path.clone(),
         source: Box::new(source),
