@@ -52,7 +52,8 @@ pub enum Command {
 }
 
 /// The process entry point: parses arguments, runs, prints errors, picks the exit code
-/// (0 success, 1 failure, 2 bad usage, bad config or bad input file).
+/// (0 success, 1 failure, 2 bad usage, bad config, a run too large for this machine or bad
+/// input file).
 pub fn main() -> ExitCode {
     crate::alloc::keep_freed_memory();
     let cli = Cli::parse();
@@ -72,6 +73,8 @@ pub fn main() -> ExitCode {
                 c.downcast_ref::<ConfigError>().is_some()
                     || c.downcast_ref::<crate::objects::BuildError>()
                         .is_some_and(|e| e.is_config())
+                    || c.downcast_ref::<crate::train::memory::MemoryError>()
+                        .is_some()
                     || c.downcast_ref::<crate::plot::PlotError>()
                         .is_some_and(|e| e.is_bad_input())
             }) {

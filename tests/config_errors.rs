@@ -211,3 +211,52 @@ fn zero_episodes_or_repetitions_are_usage_errors() {
         );
     }
 }
+
+/// Sizes that could not be allocated are refused before anything is (exit 2): an absurd one by
+/// its bound, a replay larger than the machine's memory by its estimate; the refused runs stay
+/// small (peak RSS of the children).
+#[test]
+fn sizes_that_cannot_fit_are_refused_before_they_are_allocated() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let train = |sets: &[&str]| {
+        let mut args = vec!["train", "--config", "toy/catch.toml", "--device", "flex"];
+        for s in sets {
+            args.extend_from_slice(&["--set", s]);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let rd = dir.path().join("run");
+        let rd = rd.to_str().unwrap().to_string();
+        args.extend_from_slice(&["--run-dir", &rd]);
+        octorm_in(root, &args)
+    };
+    for (set, says) in [
+        ("train.batch_size=1000000000", "train.batch_size"),
+        (
+            "train.replay_capacity=1000000000000",
+            "train.replay_capacity",
+        ),
+        ("world_model.d_model=1000000", "world_model.d_model"),
+    ] {
+        let run = train(&[set]);
+        assert_eq!(run.code, 2, "{set}: {}", run.stderr);
+        assert!(
+            run.stderr.contains(says) && run.stderr.contains("at most"),
+            "{}",
+            run.stderr
+        );
+    }
+    // Within the bound, but 1.2 TB of replay: the estimate refuses it.
+    let run = train(&[
+        "train.replay_capacity=100000000",
+        "train.total_steps=100000000",
+    ]);
+    assert_eq!(run.code, 2, "{}", run.stderr);
+    assert!(run.stderr.contains("available"), "{}", run.stderr);
+    // SAFETY: getrusage with a valid pointer to a zeroed struct.
+    let peak_kb = unsafe {
+        let mut usage: libc::rusage = std::mem::zeroed();
+        libc::getrusage(libc::RUSAGE_CHILDREN, &mut usage);
+        usage.ru_maxrss
+    };
+    assert!(peak_kb < 1 << 20, "a refused run peaked at {peak_kb} KB");
+}

@@ -24,11 +24,13 @@
 //! - [`resume`]: which config a new or resumed run trains with, and the rules a resume obeys;
 //! - [`checkpoint`], [`session`], [`run_dir`]: what a run writes, and reads back on resume;
 //! - [`settings`]: the TOML config turned into the model's, the agent's and the replay's;
+//! - [`memory`]: the replay's memory checked against the machine's before a run starts;
 //! - [`evaluate`]: full episodes with a trained agent (`octorm eval`).
 
 pub mod acting;
 pub mod checkpoint;
 pub mod evaluate;
+pub mod memory;
 pub mod resume;
 pub mod run_dir;
 pub mod session;

@@ -23,6 +23,17 @@ impl Checker {
         });
     }
 
+    /// `v <= max`: every size has a bound, so an absurd one is refused here instead of
+    /// aborting an allocation after the warm-up.
+    pub(super) fn at_most<T: PartialOrd + std::fmt::Display + Copy>(
+        &mut self,
+        key: &str,
+        v: T,
+        max: T,
+    ) {
+        self.check(v <= max, key, || format!("must be at most {max} (got {v})"));
+    }
+
     pub(super) fn positive(&mut self, key: &str, v: f64) {
         self.check(v.is_finite() && v > 0.0, key, || {
             format!("must be a positive number (got {v})")

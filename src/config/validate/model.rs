@@ -39,6 +39,32 @@ pub(super) fn validate_world_model(v: &mut Checker, wm: &WorldModelSection) {
     ] {
         v.at_least(key, val, 1);
     }
+    for (key, val, max) in [
+        (
+            "world_model.object_categoricals",
+            wm.object_categoricals,
+            1024,
+        ),
+        ("world_model.object_classes", wm.object_classes, 1024),
+        ("world_model.object_hidden", wm.object_hidden, 65_536),
+        ("world_model.object_embed", wm.object_embed, 65_536),
+        (
+            "world_model.visual_categoricals",
+            wm.visual_categoricals,
+            1024,
+        ),
+        ("world_model.visual_classes", wm.visual_classes, 1024),
+        ("world_model.visual_channels", wm.visual_channels, 1024),
+        ("world_model.visual_stages", wm.visual_stages, 8),
+        ("world_model.d_model", wm.d_model, 8192),
+        ("world_model.num_layers", wm.num_layers, 64),
+        ("world_model.num_heads", wm.num_heads, 256),
+        ("world_model.ffn_hidden", wm.ffn_hidden, 65_536),
+        ("world_model.max_seq_len", wm.max_seq_len, 4096),
+        ("world_model.reward_bins", wm.reward_bins, 4096),
+    ] {
+        v.at_most(key, val, max);
+    }
     v.check(
         wm.num_heads == 0 || wm.d_model.is_multiple_of(wm.num_heads),
         "world_model.num_heads",

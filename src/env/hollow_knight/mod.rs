@@ -448,9 +448,10 @@ impl Env for HollowKnightEnv {
                 self.reconnect(&mut backoff)?;
             }
             let timeout = self.link.reset_timeout;
+            let (width, height) = (self.game.width, self.game.height);
             let result = self
                 .exchange(&Message::Reset(protocol::Reset {}), timeout)
-                .and_then(|o| Ok((protocol::decode_frame(&o)?, o.hp)));
+                .and_then(|o| Ok((protocol::decode_announced(&o, width, height)?, o.hp)));
             match result {
                 Ok((frame, hp)) => {
                     self.scorer.start(hp);
@@ -490,9 +491,10 @@ impl Env for HollowKnightEnv {
             }
         };
         let timeout = self.link.step_timeout;
+        let (width, height) = (self.game.width, self.game.height);
         let result = self
             .exchange(&Message::Step(protocol::Step { keys }), timeout)
-            .and_then(|o| Ok((protocol::decode_frame(&o)?, o)));
+            .and_then(|o| Ok((protocol::decode_announced(&o, width, height)?, o)));
         let (frame, obs) = match result {
             Ok(ok) => ok,
             Err(e) => {

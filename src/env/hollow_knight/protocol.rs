@@ -67,6 +67,9 @@ pub const MAX_MESSAGE_BYTES: u32 = 32 * 1024 * 1024;
 const MIN_PAYLOAD: u32 = 5;
 /// Largest frame side accepted, in pixels.
 pub const MAX_FRAME_SIDE: u32 = 16_384;
+/// Largest frame accepted as decoded RGB bytes (a 4K frame is 25 MB): a PNG's few hundred
+/// kilobytes can declare a frame of gigabytes, so the size is checked before decoding.
+pub const MAX_FRAME_BYTES: u64 = 64 << 20;
 /// Most keys a key map may name (a step's bitmask is a `u32`).
 pub const MAX_KEYS: usize = 32;
 const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
@@ -376,6 +379,15 @@ fn check_size(kind: &'static str, width: u32, height: u32) -> Result<(), Protoco
         return Err(invalid(
             kind,
             format!("frame size {width}x{height} is outside 1..={MAX_FRAME_SIDE} pixels a side"),
+        ));
+    }
+    let bytes = u64::from(width) * u64::from(height) * 3;
+    if bytes > MAX_FRAME_BYTES {
+        return Err(invalid(
+            kind,
+            format!(
+                "frame size {width}x{height} decodes to {bytes} bytes, over the {MAX_FRAME_BYTES} accepted"
+            ),
         ));
     }
     Ok(())
@@ -698,6 +710,21 @@ pub fn server_handshake<S: Read + Write>(
     Ok(hello)
 }
 
+/// [`decode_frame`] for a trainer that the bridge told its frame size: an observation of another
+/// size is refused before its frame is decoded.
+pub fn decode_announced(o: &Observation, width: u32, height: u32) -> Result<Frame, ProtocolError> {
+    if (o.width, o.height) != (width, height) {
+        return Err(invalid(
+            "Observation",
+            format!(
+                "frame size {}x{}, but the bridge announced {width}x{height}",
+                o.width, o.height
+            ),
+        ));
+    }
+    decode_frame(o)
+}
+
 /// The observation's frame as RGB pixels.
 pub fn decode_frame(o: &Observation) -> Result<Frame, ProtocolError> {
     check_size("Observation", o.width, o.height)?;
@@ -801,6 +828,32 @@ pub fn encode_png(frame: &Frame) -> Result<Vec<u8>, ProtocolError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_frame_of_another_or_a_huge_size_is_refused_before_it_is_decoded() {
+        let small = Frame::new(8, 6);
+        let png = encode_png(&small).unwrap();
+        let obs = |width, height| Observation {
+            frame_index: 0,
+            width,
+            height,
+            encoding: FrameEncoding::Png,
+            events: Vec::new(),
+            hp: 5,
+            terminated: false,
+            truncated: false,
+            win: false,
+            frame: png.clone(),
+        };
+        assert!(decode_announced(&obs(8, 6), 8, 6).is_ok());
+        let err = decode_announced(&obs(16_384, 16_384), 8, 6).unwrap_err();
+        assert!(
+            err.to_string().contains("the bridge announced 8x6"),
+            "{err}"
+        );
+        let err = decode_frame(&obs(16_384, 16_384)).unwrap_err();
+        assert!(err.to_string().contains("over the"), "{err}");
+    }
 
     fn game() -> GameConfig {
         GameConfig {
