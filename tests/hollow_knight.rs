@@ -1190,3 +1190,95 @@ fn annotate_records_a_boss_annotation_set_through_the_bridge() {
     // The frames came from more than one fight: the bridge was asked to reset between them.
     assert!(server.join().unwrap() >= 2);
 }
+
+/// A hostile bridge against the trainer's deadlines: one that answers the Hello with Heartbeats
+/// forever, one that trickles its Welcome a byte at a time, and one that says nothing each hold
+/// the connection for the connect timeout at most (1 s here), and the error says what timed out
+/// and after how long; a bridge that trickles an Observation cannot stretch a step either.
+#[test]
+fn stalling_bridges_meet_a_deadline_however_their_bytes_arrive() {
+    let stall = |behaviour: &'static str| {
+        bridge(move |l| {
+            let Some(mut s) = accept(&l) else { return };
+            let _ = protocol::read_message(&mut s);
+            let started = Instant::now();
+            let welcome = protocol::encode(&Message::Welcome(protocol::Welcome {
+                version: protocol::PROTOCOL_VERSION,
+                server: "slow".into(),
+                game: game(FrameEncoding::Rgb8),
+            }));
+            while started.elapsed() < Duration::from_secs(8) {
+                let sent = match behaviour {
+                    "heartbeats" => {
+                        protocol::write_message(&mut s, &Message::Heartbeat(protocol::Heartbeat {}))
+                            .is_ok()
+                    }
+                    "trickle" => {
+                        let i = (started.elapsed().as_millis() / 100) as usize;
+                        i >= welcome.len() || s.write_all(&welcome[i..i + 1]).is_ok()
+                    }
+                    _ => {
+                        // Silent, until the trainer hangs up.
+                        s.set_read_timeout(Some(Duration::from_millis(100)))
+                            .unwrap();
+                        !matches!(std::io::Read::read(&mut s, &mut [0u8; 1]), Ok(0))
+                    }
+                };
+                if !sent {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    for behaviour in ["heartbeats", "trickle", "silence"] {
+        let (addr, server) = stall(behaviour);
+        let mut cfg = config(&addr);
+        cfg.connect_timeout_secs = 1.0;
+        cfg.reconnect_attempts = 0;
+        let started = Instant::now();
+        let err = HollowKnightEnv::new(&cfg)
+            .err()
+            .expect("a stalled handshake");
+        let took = started.elapsed();
+        let text = err.to_string();
+        assert!(
+            took < Duration::from_secs(3),
+            "{behaviour}: {took:?}: {text}"
+        );
+        assert!(
+            text.contains("the handshake with the bridge") && text.contains("longer than 1.0 s"),
+            "{behaviour}: {text}"
+        );
+        server.join().unwrap();
+    }
+
+    // An Observation trickled after the Step: the step gives up at its own deadline.
+    let (addr, server) = bridge(move |l| {
+        let mut s = accept_bridge(&l, &game(FrameEncoding::Rgb8));
+        expect_reset(&mut s);
+        send(&mut s, &observation(0, FrameEncoding::Rgb8, vec![], 9));
+        let _ = expect_step(&mut s);
+        let bytes = protocol::encode(&observation(1, FrameEncoding::Rgb8, vec![], 9));
+        for b in bytes.iter().take(60) {
+            if s.write_all(std::slice::from_ref(b)).is_err() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    });
+    let mut cfg = config(&addr);
+    cfg.step_timeout_secs = 1.0;
+    cfg.reconnect_attempts = 0;
+    let mut env = HollowKnightEnv::new(&cfg).unwrap();
+    env.reset(None).unwrap();
+    let started = Instant::now();
+    let step = env.step(&keys(0)).unwrap();
+    assert!(step.truncated, "a lost step truncates the episode");
+    assert!(
+        started.elapsed() < Duration::from_secs(3),
+        "{:?}",
+        started.elapsed()
+    );
+    server.join().unwrap();
+}

@@ -59,6 +59,8 @@ use std::time::{Duration, Instant};
 pub const KEYS: [&str; 8] = ["W", "A", "S", "D", "J", "K", "L", "I"];
 /// The longest wait between two connection attempts.
 const MAX_BACKOFF: Duration = Duration::from_secs(30);
+/// How often a trainer waiting for the bridge says so.
+const WAIT_NOTICE: Duration = Duration::from_secs(5);
 
 /// Connection and retry settings, from the config.
 #[derive(Debug, Clone)]
@@ -137,14 +139,33 @@ impl Backoff {
         }
     }
 
-    /// Waits before the next retry; `false` when the limits allow none.
-    fn wait(&mut self) -> bool {
+    /// Waits before the next retry, saying so every [`WAIT_NOTICE`] (`why`: the last attempt's
+    /// error); `false` when the limits allow none.
+    fn wait(&mut self, address: &str, why: &dyn std::fmt::Display) -> bool {
         let left = self.retry_for.saturating_sub(self.started.elapsed());
         if self.retries >= self.limit || left.is_zero() {
             return false;
         }
         self.retries += 1;
-        std::thread::sleep(self.delay.min(left));
+        let until = Instant::now() + self.delay.min(left);
+        tracing::warn!(
+            "waiting for the Hollow Knight bridge at {address} (attempt {} failed: {why}); trying again for up to {:.0} s more",
+            self.retries,
+            left.as_secs_f64()
+        );
+        loop {
+            let rest = until.saturating_duration_since(Instant::now());
+            if rest.is_zero() {
+                break;
+            }
+            std::thread::sleep(rest.min(WAIT_NOTICE));
+            if Instant::now() < until {
+                tracing::warn!(
+                    "still waiting for the Hollow Knight bridge at {address} ({:.0} s so far)",
+                    self.started.elapsed().as_secs_f64()
+                );
+            }
+        }
         self.delay = (self.delay * 2).min(MAX_BACKOFF);
         true
     }
@@ -271,20 +292,17 @@ impl HollowKnightEnv {
         msg: &Message,
         timeout: Duration,
     ) -> Result<protocol::Observation, ProtocolError> {
-        let stream = self.stream.as_mut().ok_or(ProtocolError::Closed)?;
-        let _ = stream.set_write_timeout(Some(timeout));
-        protocol::write_message(stream, msg)?;
-        let deadline = Instant::now() + timeout;
+        let stream = self.stream.as_ref().ok_or(ProtocolError::Closed)?;
+        // One deadline for the request and its answer: Heartbeats and a trickled Observation
+        // do not extend it.
+        let mut io = protocol::Deadline::new(
+            stream,
+            timeout,
+            format!("the bridge's Observation answering {}", msg.kind()),
+        );
+        protocol::write_message(&mut io, msg)?;
         loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return Err(ProtocolError::Io(std::io::Error::new(
-                    std::io::ErrorKind::TimedOut,
-                    format!("no Observation within {:.1} s", timeout.as_secs_f64()),
-                )));
-            }
-            stream.set_read_timeout(Some(left))?;
-            match protocol::read_message(stream)? {
+            match protocol::read_message(&mut io)? {
                 Message::Heartbeat(_) => continue,
                 Message::Observation(o) => {
                     if (o.width, o.height) != (self.game.width, self.game.height) {
@@ -374,12 +392,16 @@ fn connect_once(link: &Link) -> Result<(TcpStream, protocol::Welcome), ProtocolE
     let mut last = None;
     for addr in addrs {
         match TcpStream::connect_timeout(&addr, link.connect_timeout) {
-            Ok(mut s) => {
+            Ok(s) => {
                 let _ = s.set_nodelay(true);
-                s.set_read_timeout(Some(link.connect_timeout))?;
-                s.set_write_timeout(Some(link.connect_timeout))?;
                 let client = concat!("octorm ", env!("CARGO_PKG_VERSION"));
-                let welcome = protocol::client_handshake(&mut s, &link.token, client)?;
+                // Heartbeats or a trickled Welcome do not stretch the handshake.
+                let mut io = protocol::Deadline::new(
+                    &s,
+                    link.connect_timeout,
+                    format!("the handshake with the bridge at {addr} (env.connect_timeout_secs)"),
+                );
+                let welcome = protocol::client_handshake(&mut io, &link.token, client)?;
                 return Ok((s, welcome));
             }
             Err(e) => last = Some(e),
@@ -406,7 +428,7 @@ fn connect_retrying(
                 });
             }
             Err(e) => {
-                if !backoff.wait() {
+                if !backoff.wait(&link.address, &e) {
                     return Err(HollowKnightError::Unreachable {
                         address: link.address.clone(),
                         attempts: backoff.attempts(),
@@ -448,10 +470,9 @@ impl Env for HollowKnightEnv {
                 self.reconnect(&mut backoff)?;
             }
             let timeout = self.link.reset_timeout;
-            let (width, height) = (self.game.width, self.game.height);
             let result = self
                 .exchange(&Message::Reset(protocol::Reset {}), timeout)
-                .and_then(|o| Ok((protocol::decode_announced(&o, width, height)?, o.hp)));
+                .and_then(|o| Ok((protocol::decode_frame(&o)?, o.hp)));
             match result {
                 Ok((frame, hp)) => {
                     self.scorer.start(hp);
@@ -463,7 +484,7 @@ impl Env for HollowKnightEnv {
                     let why = format!("reset failed: {e}");
                     self.drop_connection(&why);
                     self.note(format!("{why}; reconnecting to {}", self.link.address));
-                    if !backoff.wait() {
+                    if !backoff.wait(&self.link.address, &e) {
                         return Err(HollowKnightError::Unreachable {
                             address: self.link.address.clone(),
                             attempts: backoff.attempts(),
@@ -491,10 +512,9 @@ impl Env for HollowKnightEnv {
             }
         };
         let timeout = self.link.step_timeout;
-        let (width, height) = (self.game.width, self.game.height);
         let result = self
             .exchange(&Message::Step(protocol::Step { keys }), timeout)
-            .and_then(|o| Ok((protocol::decode_announced(&o, width, height)?, o)));
+            .and_then(|o| Ok((protocol::decode_frame(&o)?, o)));
         let (frame, obs) = match result {
             Ok(ok) => ok,
             Err(e) => {

@@ -57,7 +57,9 @@
 use super::events::Event;
 use crate::env::frame::Frame;
 use serde::{Deserialize, Serialize};
-use std::io::{Read, Write};
+use std::io::{ErrorKind, Read, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
 
 /// The protocol version this build speaks; both sides must use the same one.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -578,6 +580,79 @@ pub fn write_message(w: &mut impl Write, msg: &Message) -> Result<(), ProtocolEr
     Ok(())
 }
 
+/// A TCP stream under one deadline for a whole exchange: every read and write gets the time
+/// left, so the exchange ends in time however its bytes arrive (a byte at a time, Heartbeats in
+/// between), and the deadline passing is an error that names what took too long and the time
+/// it had (not the socket's bare `WouldBlock`).
+pub struct Deadline<'a> {
+    stream: &'a TcpStream,
+    deadline: Instant,
+    allowed: Duration,
+    what: String,
+}
+
+impl<'a> Deadline<'a> {
+    /// `what` had `allowed` from now, on `stream`.
+    pub fn new(stream: &'a TcpStream, allowed: Duration, what: impl Into<String>) -> Self {
+        Self {
+            stream,
+            deadline: Instant::now() + allowed,
+            allowed,
+            what: what.into(),
+        }
+    }
+
+    fn left(&self) -> std::io::Result<Duration> {
+        let left = self.deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            Err(self.timed_out())
+        } else {
+            Ok(left)
+        }
+    }
+
+    fn timed_out(&self) -> std::io::Error {
+        std::io::Error::new(
+            std::io::ErrorKind::TimedOut,
+            format!(
+                "{} took longer than {:.1} s",
+                self.what,
+                self.allowed.as_secs_f64()
+            ),
+        )
+    }
+
+    /// The socket's own timeouts as this deadline's error.
+    fn named(&self, r: std::io::Result<usize>) -> std::io::Result<usize> {
+        match r {
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                Err(self.timed_out())
+            }
+            r => r,
+        }
+    }
+}
+
+impl Read for Deadline<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.stream.set_read_timeout(Some(self.left()?))?;
+        let r = (&mut &*self.stream).read(buf);
+        self.named(r)
+    }
+}
+
+impl Write for Deadline<'_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.stream.set_write_timeout(Some(self.left()?))?;
+        let r = (&mut &*self.stream).write(buf);
+        self.named(r)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        (&mut &*self.stream).flush()
+    }
+}
+
 /// Reads the next message that is not a [`Heartbeat`].
 pub fn read_skipping_heartbeats(r: &mut impl Read) -> Result<Message, ProtocolError> {
     loop {
@@ -710,21 +785,6 @@ pub fn server_handshake<S: Read + Write>(
     Ok(hello)
 }
 
-/// [`decode_frame`] for a trainer that the bridge told its frame size: an observation of another
-/// size is refused before its frame is decoded.
-pub fn decode_announced(o: &Observation, width: u32, height: u32) -> Result<Frame, ProtocolError> {
-    if (o.width, o.height) != (width, height) {
-        return Err(invalid(
-            "Observation",
-            format!(
-                "frame size {}x{}, but the bridge announced {width}x{height}",
-                o.width, o.height
-            ),
-        ));
-    }
-    decode_frame(o)
-}
-
 /// The observation's frame as RGB pixels.
 pub fn decode_frame(o: &Observation) -> Result<Frame, ProtocolError> {
     check_size("Observation", o.width, o.height)?;
@@ -830,9 +890,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_frame_of_another_or_a_huge_size_is_refused_before_it_is_decoded() {
-        let small = Frame::new(8, 6);
-        let png = encode_png(&small).unwrap();
+    fn a_frame_that_would_decode_to_gigabytes_is_refused_before_it_is_decoded() {
+        let png = encode_png(&Frame::new(8, 6)).unwrap();
         let obs = |width, height| Observation {
             frame_index: 0,
             width,
@@ -845,13 +904,17 @@ mod tests {
             win: false,
             frame: png.clone(),
         };
-        assert!(decode_announced(&obs(8, 6), 8, 6).is_ok());
-        let err = decode_announced(&obs(16_384, 16_384), 8, 6).unwrap_err();
-        assert!(
-            err.to_string().contains("the bridge announced 8x6"),
-            "{err}"
-        );
+        assert!(decode_frame(&obs(8, 6)).is_ok());
         let err = decode_frame(&obs(16_384, 16_384)).unwrap_err();
+        assert!(err.to_string().contains("over the"), "{err}");
+        let mut welcome = game();
+        (welcome.width, welcome.height) = (16_384, 16_384);
+        let bytes = encode(&Message::Welcome(Welcome {
+            version: PROTOCOL_VERSION,
+            server: "s".into(),
+            game: welcome,
+        }));
+        let err = decode(&bytes).unwrap_err();
         assert!(err.to_string().contains("over the"), "{err}");
     }
 
