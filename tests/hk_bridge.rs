@@ -405,3 +405,41 @@ fn bad_settings_stop_the_bridge_before_it_listens() {
     assert_eq!(img.get_pixel(5, 5).0, [255, 255, 255]);
     assert_eq!(img.get_pixel(6, 6).0, [0, 0, BLUE]);
 }
+
+/// Strangers that connect and stall (silence, a byte every second) do not hold the bridge: a
+/// trainer connecting after them is served at once, and each stranger is dropped when its
+/// handshake's deadline passes.
+#[test]
+fn a_stalling_stranger_never_holds_the_bridge() {
+    use std::io::Write;
+    let rig = rig("Hollow Knight strangers", &[]);
+    let addr = rig.bridge.address.clone();
+    let silent = TcpStream::connect(&addr).unwrap();
+    let mut trickler = TcpStream::connect(&addr).unwrap();
+    let hello = protocol::encode(&Message::Hello(Hello {
+        version: PROTOCOL_VERSION,
+        token: TOKEN.into(),
+        client: "trickler".into(),
+    }));
+    let feed = std::thread::spawn(move || {
+        for b in hello.iter().take(8) {
+            if trickler.write_all(std::slice::from_ref(b)).is_err() {
+                return;
+            }
+            std::thread::sleep(Duration::from_secs(1));
+        }
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let started = std::time::Instant::now();
+    let mut env = HollowKnightEnv::new(&config(&addr, TOKEN)).unwrap();
+    assert!(
+        started.elapsed() < Duration::from_secs(3),
+        "the trainer waited {:?} behind the strangers",
+        started.elapsed()
+    );
+    env.reset(None).unwrap();
+    rig.bridge
+        .wait_stderr("the trainer's Hello took longer than 5.0 s");
+    feed.join().unwrap();
+    drop(silent);
+}

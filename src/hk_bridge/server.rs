@@ -18,13 +18,14 @@ use super::keys::{HeldKeys, Keyboard};
 use super::script::ResetStep;
 use crate::env::Frame;
 use crate::env::hollow_knight::protocol::{
-    self, Bye, ErrorCode, ErrorMessage, FrameEncoding, GameConfig, Heartbeat, Message, Observation,
-    ProtocolError,
+    self, Bye, Deadline, ErrorCode, ErrorMessage, FrameEncoding, GameConfig, Heartbeat, Hello,
+    Message, Observation, ProtocolError,
 };
 use std::io::ErrorKind;
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender};
 use std::time::{Duration, Instant};
 
 /// How often an idle bridge looks at the socket, the stop flag and the clock.
@@ -35,6 +36,10 @@ const LOG_POLL: Duration = Duration::from_millis(100);
 const HEARTBEAT: Duration = Duration::from_secs(1);
 /// A message whose first byte has arrived must arrive whole within this; writes too.
 const IO_TIMEOUT: Duration = Duration::from_secs(10);
+/// An unauthenticated connection has this long for its whole handshake, however it sends.
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+/// Handshakes under way at once; a connection beyond them is closed at once.
+const MAX_HANDSHAKES: usize = 16;
 /// How long a reset's menu key is held.
 const TAP_HOLD: Duration = Duration::from_millis(50);
 
@@ -64,8 +69,15 @@ enum Fail {
     Refuse(ErrorCode, String),
     /// The stop flag was raised.
     Stop,
-    /// A new connection replaces this idle one.
-    Replaced(TcpStream, SocketAddr),
+    /// A new, authenticated connection replaces this idle one.
+    Replaced(Authenticated),
+}
+
+/// A connection that completed the handshake.
+struct Authenticated {
+    stream: TcpStream,
+    peer: SocketAddr,
+    hello: Hello,
 }
 
 impl From<ProtocolError> for Fail {
@@ -120,29 +132,30 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
         self.stop.load(Ordering::SeqCst)
     }
 
-    /// Serves trainers on `listener`, one at a time, until the stop flag is raised.
+    /// Serves trainers on `listener`, one at a time, until the stop flag is raised. Connections
+    /// are authenticated apart from the game ([`gatekeeper`]), so a stranger that connects and
+    /// stalls never holds the bridge.
     pub fn serve(&mut self, listener: TcpListener) -> std::io::Result<()> {
-        listener.set_nonblocking(true)?;
-        let mut next: Option<(TcpStream, SocketAddr)> = None;
+        let (incoming, gate) = gatekeeper(
+            listener,
+            self.settings.token.clone(),
+            self.settings.game.clone(),
+            self.stop.clone(),
+        )?;
+        let mut next: Option<Authenticated> = None;
         while !self.stopped() {
-            let (stream, peer) = match next.take() {
+            let conn = match next.take() {
                 Some(c) => c,
-                None => match listener.accept() {
+                None => match incoming.recv_timeout(POLL) {
                     Ok(c) => c,
-                    Err(e) if e.kind() == ErrorKind::WouldBlock => {
-                        std::thread::sleep(POLL);
-                        continue;
-                    }
-                    Err(e) => {
-                        tracing::warn!("cannot accept a connection: {e}");
-                        std::thread::sleep(Duration::from_millis(200));
-                        continue;
-                    }
+                    Err(RecvTimeoutError::Timeout) => continue,
+                    Err(RecvTimeoutError::Disconnected) => break,
                 },
             };
-            next = self.session(stream, peer, &listener);
+            next = self.session(conn, &incoming);
         }
         self.release_keys("the bridge is stopping");
+        let _ = gate.join();
         Ok(())
     }
 
@@ -154,32 +167,24 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
         }
     }
 
-    /// One connection from handshake to close; returns a connection that replaced it.
+    /// One authenticated connection until it closes; returns a connection that replaced it.
     fn session(
         &mut self,
-        mut s: TcpStream,
-        peer: SocketAddr,
-        listener: &TcpListener,
-    ) -> Option<(TcpStream, SocketAddr)> {
+        conn: Authenticated,
+        incoming: &Receiver<Authenticated>,
+    ) -> Option<Authenticated> {
+        let Authenticated {
+            stream: mut s,
+            peer,
+            hello,
+        } = conn;
         let setup = s
-            .set_nonblocking(false)
-            .and_then(|_| s.set_nodelay(true))
-            .and_then(|_| s.set_read_timeout(Some(IO_TIMEOUT)))
+            .set_read_timeout(Some(IO_TIMEOUT))
             .and_then(|_| s.set_write_timeout(Some(IO_TIMEOUT)));
         if let Err(e) = setup {
             tracing::warn!("{peer}: cannot set up the connection: {e}");
             return None;
         }
-        let token = self.settings.token.as_deref();
-        let hello =
-            match protocol::server_handshake(&mut s, token, SERVER_NAME, &self.settings.game) {
-                Ok(h) => h,
-                Err(e) => {
-                    tracing::warn!("{peer}: {e}");
-                    let _ = s.shutdown(std::net::Shutdown::Both);
-                    return None;
-                }
-            };
         tracing::info!("{peer}: `{}` connected", hello.client);
         let now = Instant::now();
         let mut conn = Conn {
@@ -191,7 +196,7 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
             last_message: now,
             next_tick: now,
         };
-        let outcome = self.converse(&mut s, &mut conn, listener);
+        let outcome = self.converse(&mut s, &mut conn, incoming);
         let mut replaced = None;
         let why = match outcome {
             Fail::Gone(why) => why,
@@ -209,14 +214,15 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
                 );
                 "the bridge is stopping".into()
             }
-            Fail::Replaced(stream, new_peer) => {
+            Fail::Replaced(new) => {
+                let new_peer = new.peer;
                 let _ = send(
                     &mut s,
                     &Message::Bye(Bye {
                         reason: format!("replaced by a new connection from {new_peer}"),
                     }),
                 );
-                replaced = Some((stream, new_peer));
+                replaced = Some(new);
                 format!("idle, replaced by a new connection from {new_peer}")
             }
         };
@@ -226,9 +232,14 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
         replaced
     }
 
-    fn converse(&mut self, s: &mut TcpStream, conn: &mut Conn, listener: &TcpListener) -> Fail {
+    fn converse(
+        &mut self,
+        s: &mut TcpStream,
+        conn: &mut Conn,
+        incoming: &Receiver<Authenticated>,
+    ) -> Fail {
         loop {
-            if let Err(f) = self.wait_for_message(s, conn, listener) {
+            if let Err(f) = self.wait_for_message(s, conn, incoming) {
                 return f;
             }
             let msg = match protocol::read_message(s) {
@@ -271,12 +282,13 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
     }
 
     /// Waits until a message starts to arrive, meanwhile watching the stop flag, the event log
-    /// (a fight that ends releases the keys at once), the watchdog and the listener.
+    /// (a fight that ends releases the keys at once), the watchdog and new authenticated
+    /// connections.
     fn wait_for_message(
         &mut self,
         s: &mut TcpStream,
         conn: &mut Conn,
-        listener: &TcpListener,
+        incoming: &Receiver<Authenticated>,
     ) -> Result<(), Fail> {
         s.set_read_timeout(Some(POLL))
             .map_err(|e| Fail::Gone(e.to_string()))?;
@@ -316,12 +328,10 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
                 );
                 self.release_keys("watchdog");
             }
-            if idle >= self.settings.watchdog {
-                match listener.accept() {
-                    Ok((stream, peer)) => return Err(Fail::Replaced(stream, peer)),
-                    Err(e) if e.kind() == ErrorKind::WouldBlock => {}
-                    Err(e) => tracing::warn!("cannot accept a connection: {e}"),
-                }
+            if idle >= self.settings.watchdog
+                && let Ok(new) = incoming.try_recv()
+            {
+                return Err(Fail::Replaced(new));
             }
         }
     }
@@ -542,6 +552,79 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
         let msg = self.observe(conn, frame, terminated, truncated && !terminated)?;
         send(s, &msg)?;
         Ok(())
+    }
+}
+
+/// Accepts connections on `listener` until `stop` is raised and runs each one's handshake on
+/// a thread of its own, under [`HANDSHAKE_TIMEOUT`] for the whole of it (Heartbeats and a
+/// trickled Hello do not extend it); the connections that authenticate arrive on the returned
+/// channel. A stranger that connects and says nothing, or a byte every few seconds, costs a
+/// thread for five seconds and never holds the bridge; beyond [`MAX_HANDSHAKES`] at once,
+/// connections are closed unread.
+fn gatekeeper(
+    listener: TcpListener,
+    token: Option<String>,
+    game: GameConfig,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<(Receiver<Authenticated>, std::thread::JoinHandle<()>)> {
+    listener.set_nonblocking(true)?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let active = Arc::new(AtomicUsize::new(0));
+    let gate = std::thread::spawn(move || {
+        while !stop.load(Ordering::SeqCst) {
+            match listener.accept() {
+                Ok((stream, peer)) => {
+                    if active.load(Ordering::SeqCst) >= MAX_HANDSHAKES {
+                        tracing::warn!("{peer}: {MAX_HANDSHAKES} handshakes under way; closed");
+                        continue;
+                    }
+                    active.fetch_add(1, Ordering::SeqCst);
+                    let (tx, active) = (tx.clone(), active.clone());
+                    let (token, game) = (token.clone(), game.clone());
+                    std::thread::spawn(move || {
+                        handshake(stream, peer, token.as_deref(), &game, &tx);
+                        active.fetch_sub(1, Ordering::SeqCst);
+                    });
+                }
+                Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(POLL),
+                Err(e) => {
+                    tracing::warn!("cannot accept a connection: {e}");
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            }
+        }
+    });
+    Ok((rx, gate))
+}
+
+/// One connection's handshake; an authenticated connection goes to `tx`.
+fn handshake(
+    stream: TcpStream,
+    peer: SocketAddr,
+    token: Option<&str>,
+    game: &GameConfig,
+    tx: &Sender<Authenticated>,
+) {
+    if let Err(e) = stream
+        .set_nonblocking(false)
+        .and_then(|_| stream.set_nodelay(true))
+    {
+        tracing::warn!("{peer}: cannot set up the connection: {e}");
+        return;
+    }
+    let mut io = Deadline::new(&stream, HANDSHAKE_TIMEOUT, "the trainer's Hello");
+    match protocol::server_handshake(&mut io, token, SERVER_NAME, game) {
+        Ok(hello) => {
+            let _ = tx.send(Authenticated {
+                stream,
+                peer,
+                hello,
+            });
+        }
+        Err(e) => {
+            tracing::warn!("{peer}: {e}");
+            let _ = stream.shutdown(std::net::Shutdown::Both);
+        }
     }
 }
 
