@@ -306,3 +306,145 @@ fn the_checkpoint_loader_never_panics() {
     std::fs::write(&meta, &good).unwrap();
     assert!(checkpoint::load_meta(&ck).is_ok());
 }
+
+/// Every numeric key of every section, as `--set` takes them.
+const NUMERIC_KEYS: &[&str] = &[
+    "env.frame_skip",
+    "env.noop_max",
+    "env.max_episode_frames",
+    "env.image_size",
+    "env.repeat_action_probability",
+    "world_model.object_categoricals",
+    "world_model.object_classes",
+    "world_model.object_hidden",
+    "world_model.object_embed",
+    "world_model.visual_categoricals",
+    "world_model.visual_classes",
+    "world_model.visual_channels",
+    "world_model.visual_stages",
+    "world_model.unimix",
+    "world_model.d_model",
+    "world_model.num_layers",
+    "world_model.num_heads",
+    "world_model.ffn_hidden",
+    "world_model.dropout",
+    "world_model.max_seq_len",
+    "world_model.reward_bins",
+    "world_model.free_bits",
+    "world_model.learning_rate",
+    "world_model.grad_clip",
+    "agent.hidden",
+    "agent.layers",
+    "agent.critic_bins",
+    "agent.gamma",
+    "agent.lambda",
+    "agent.entropy_coef",
+    "agent.learning_rate",
+    "train.total_steps",
+    "train.train_ratio",
+    "train.batch_size",
+    "train.batch_length",
+    "train.imagine_batch_size",
+    "train.imagine_context",
+    "train.imagine_horizon",
+    "train.imagine_every",
+    "train.env_context",
+    "train.replay_capacity",
+    "train.epsilon",
+    "train.checkpoint_every",
+    "eval.episodes",
+    "logging.log_every",
+];
+
+/// The largest value each size may take (docs/configuration.md, "Upper bounds").
+fn bound(key: &str) -> Option<f64> {
+    Some(match key {
+        "world_model.d_model" => 8192.0,
+        "world_model.num_layers" | "agent.layers" => 64.0,
+        "world_model.object_hidden" | "world_model.object_embed" | "world_model.ffn_hidden" => {
+            65_536.0
+        }
+        "agent.hidden" | "train.imagine_batch_size" => 65_536.0,
+        "train.batch_size" => 4096.0,
+        "train.batch_length" | "train.imagine_context" | "train.imagine_horizon" => 1024.0,
+        "train.replay_capacity" => 1e8,
+        "env.image_size" => 512.0,
+        _ => return None,
+    })
+}
+
+fn numbers() -> impl Strategy<Value = String> {
+    prop_oneof![
+        any::<i64>().prop_map(|n| n.to_string()),
+        (0u64..5000).prop_map(|n| n.to_string()),
+        any::<f64>().prop_map(|x| format!("{x:e}")),
+        Just("nan".to_string()),
+        Just("inf".to_string()),
+        Just("-inf".to_string()),
+        Just("1e300".to_string()),
+        Just("18446744073709551616".to_string()),
+    ]
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    /// Any value for any numeric key: the validator returns (never panics), and a config it
+    /// accepts keeps every size within its bound.
+    #[test]
+    fn the_validator_bounds_every_numeric_field(
+        picks in prop::collection::vec((0..NUMERIC_KEYS.len(), numbers()), 1..4),
+    ) {
+        let sets: Vec<String> = picks
+            .iter()
+            .map(|(k, v)| format!("{}={v}", NUMERIC_KEYS[*k]))
+            .collect();
+        if let Ok(c) = config::parse("catch-cpu.toml", CONFIG, &sets) {
+            let t = toml::Value::try_from(&c).unwrap();
+            let value = |key: &str| -> f64 {
+                let (section, name) = key.split_once('.').unwrap();
+                let v = &t[section][name];
+                v.as_float().or_else(|| v.as_integer().map(|i| i as f64)).unwrap()
+            };
+            for key in NUMERIC_KEYS {
+                if let Some(max) = bound(key) {
+                    prop_assert!(value(key) <= max, "{key} = {} accepted", value(key));
+                }
+            }
+        }
+    }
+
+    /// A frame from a peer, of any declared size and encoding and any bytes: decoding returns
+    /// (never panics), and what it returns has the declared size.
+    #[test]
+    fn the_frame_decoder_never_panics(
+        width in prop_oneof![1u32..64, any::<u32>()],
+        height in prop_oneof![1u32..64, any::<u32>()],
+        png in any::<bool>(),
+        e in edits(),
+    ) {
+        use octorm::env::hollow_knight::protocol::{self, FrameEncoding, Observation};
+        let source = octorm::env::Frame::new(8, 6);
+        let bytes = if png {
+            apply(&protocol::encode_png(&source).unwrap(), &e)
+        } else {
+            apply(&source.data, &e)
+        };
+        let obs = Observation {
+            frame_index: 0,
+            width,
+            height,
+            encoding: if png { FrameEncoding::Png } else { FrameEncoding::Rgb8 },
+            events: Vec::new(),
+            hp: 0,
+            terminated: false,
+            truncated: false,
+            win: false,
+            frame: bytes,
+        };
+        if let Ok(f) = protocol::decode_frame(&obs) {
+            prop_assert_eq!((f.width, f.height), (width as usize, height as usize));
+            prop_assert_eq!(f.data.len(), f.width * f.height * 3);
+        }
+    }
+}
