@@ -205,7 +205,13 @@ impl<'a> Trainer<'a> {
         wm_cfg.validate().context("invalid world-model settings")?;
         let agent_cfg = settings::agent_config(config, wm_cfg.feature_dim(), space);
         let replay_cfg = settings::replay_config(config, obj_dim);
-        super::memory::check_replay(&replay_cfg, super::memory::available_bytes())?;
+        super::memory::check(
+            &replay_cfg,
+            &wm_cfg,
+            &agent_cfg,
+            &config.train,
+            super::memory::available_bytes(),
+        )?;
         let t = &config.train;
 
         let restored = match &opts.resume {
