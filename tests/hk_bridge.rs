@@ -406,7 +406,8 @@ fn bad_settings_stop_the_bridge_before_it_listens() {
     assert_eq!(img.get_pixel(6, 6).0, [0, 0, BLUE]);
 }
 
-/// Strangers that connect and stall (silence, a byte every second) do not hold the bridge: a
+/// Strangers that connect and stall (silence, a byte every second, Heartbeats and no Hello) do
+/// not hold the bridge: a
 /// trainer connecting after them is served at once, and each stranger is dropped when its
 /// handshake's deadline passes.
 #[test]
@@ -429,6 +430,16 @@ fn a_stalling_stranger_never_holds_the_bridge() {
             std::thread::sleep(Duration::from_secs(1));
         }
     });
+    let mut beating = TcpStream::connect(&addr).unwrap();
+    let beats = std::thread::spawn(move || {
+        for _ in 0..16 {
+            let beat = Message::Heartbeat(protocol::Heartbeat {});
+            if protocol::write_message(&mut beating, &beat).is_err() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    });
     std::thread::sleep(Duration::from_millis(300));
     let started = std::time::Instant::now();
     let mut env = HollowKnightEnv::new(&config(&addr, TOKEN)).unwrap();
@@ -441,5 +452,6 @@ fn a_stalling_stranger_never_holds_the_bridge() {
     rig.bridge
         .wait_stderr("the trainer's Hello took longer than 5.0 s");
     feed.join().unwrap();
+    beats.join().unwrap();
     drop(silent);
 }

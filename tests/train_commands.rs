@@ -1014,7 +1014,42 @@ fn sigterm_checkpoints_and_exits_143() {
     assert_eq!(out.status.code(), Some(143), "{stdout}\n{stderr}");
     assert!(stderr.contains("stopping after this step"), "{stderr}");
     assert!(stdout.contains("interrupted after"), "{stdout}");
-    assert!(latest_meta(&run_dir)["env_steps"].as_u64().unwrap() > 0);
+    let stopped_at = latest_meta(&run_dir)["env_steps"].as_u64().unwrap();
+    assert!(stopped_at > 0);
+    // The checkpoint resumes: the run goes on past it (and is stopped again).
+    let child = Command::new(env!("CARGO_BIN_EXE_octorm"))
+        .args([
+            "train",
+            "--resume",
+            run_dir.to_str().unwrap(),
+            "--device",
+            "flex",
+        ])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let past = |m: &str| {
+        m.lines().any(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s > stopped_at)
+        })
+    };
+    let deadline = Instant::now() + Duration::from_secs(240);
+    while !std::fs::read_to_string(&metrics).is_ok_and(|m| past(&m)) {
+        assert!(
+            Instant::now() < deadline,
+            "the resumed run never went past {stopped_at}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    send("-INT", &child);
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130));
+    assert!(latest_meta(&run_dir)["env_steps"].as_u64().unwrap() > stopped_at);
 }
 
 /// With a large train ratio one env step owes a long burst of train steps; a signal inside it

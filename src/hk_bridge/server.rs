@@ -34,7 +34,8 @@ const POLL: Duration = Duration::from_millis(10);
 const LOG_POLL: Duration = Duration::from_millis(100);
 /// Heartbeats during a long reset.
 const HEARTBEAT: Duration = Duration::from_secs(1);
-/// A message whose first byte has arrived must arrive whole within this; writes too.
+/// A message whose first byte has arrived must arrive whole within this (a deadline, not a limit
+/// on each read); writes too.
 const IO_TIMEOUT: Duration = Duration::from_secs(10);
 /// An unauthenticated connection has this long for its whole handshake, however it sends.
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
@@ -242,7 +243,9 @@ impl<C: Capture, K: Keyboard> Bridge<C, K> {
             if let Err(f) = self.wait_for_message(s, conn, incoming) {
                 return f;
             }
-            let msg = match protocol::read_message(s) {
+            // Once its first byte is in, a message has IO_TIMEOUT to arrive whole, however slowly
+            // its bytes come.
+            let msg = match protocol::read_message(&mut Deadline::new(s, IO_TIMEOUT, "a message")) {
                 Ok(m) => m,
                 Err(e @ (ProtocolError::Closed | ProtocolError::Io(_))) => {
                     return Fail::Gone(e.to_string());
