@@ -407,9 +407,8 @@ fn bad_settings_stop_the_bridge_before_it_listens() {
 }
 
 /// Strangers that connect and stall (silence, a byte every second, Heartbeats and no Hello) do
-/// not hold the bridge: a
-/// trainer connecting after them is served at once, and each stranger is dropped when its
-/// handshake's deadline passes.
+/// not hold the bridge: a trainer connecting after them is served at once, and each stranger is
+/// dropped when its handshake's deadline passes.
 #[test]
 fn a_stalling_stranger_never_holds_the_bridge() {
     use std::io::Write;
