@@ -55,21 +55,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
             "sampled actions"
         }
     );
-    let report = evaluate(&policy, &settings, |event| match event {
-        EvalEvent::Progress {
-            episode,
-            steps,
-            ret,
-        } => println!(
-            "episode {}: {steps} steps so far, return {ret}",
-            episode + 1
-        ),
-        EvalEvent::Episode {
-            episode,
-            ret,
-            steps,
-        } => println!("episode {}: return {ret} ({steps} steps)", episode + 1),
-    })?;
+    let report = evaluate(&policy, &settings, print_event)?;
     if report.interrupted {
         println!(
             "interrupted after {} of {} episodes; eval.json is not written (a score needs every episode)",
@@ -95,4 +81,22 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         println!("wrote {}", p.display());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn print_event(event: EvalEvent) {
+    match event {
+        EvalEvent::Progress {
+            episode,
+            steps,
+            ret,
+        } => println!(
+            "episode {}: {steps} steps so far, return {ret}",
+            episode + 1
+        ),
+        EvalEvent::Episode {
+            episode,
+            ret,
+            steps,
+        } => println!("episode {}: return {ret} ({steps} steps)", episode + 1),
+    }
 }

@@ -79,6 +79,16 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         model_name(&config.world_model)
     );
     let summary = train::train(&config, &record, &opts)?;
+    print_summary(&summary);
+    Ok(ExitCode::from(
+        match (summary.interrupted, signals::received()) {
+            (false, _) => 0,
+            (true, signal) => signals::exit_code(signal.unwrap_or(signals::SIGINT)),
+        },
+    ))
+}
+
+fn print_summary(summary: &train::TrainSummary) {
     let ended = if summary.interrupted {
         "interrupted"
     } else {
@@ -92,12 +102,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
     if let Some(c) = &summary.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    Ok(ExitCode::from(
-        match (summary.interrupted, signals::received()) {
-            (false, _) => 0,
-            (true, signal) => signals::exit_code(signal.unwrap_or(signals::SIGINT)),
-        },
-    ))
 }
 
 /// The world model as the start-up line names it.
