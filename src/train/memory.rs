@@ -24,15 +24,21 @@ pub struct MemoryError {
     pub available: u64,
 }
 
-/// A lower bound on the world model's parameters: the weight matrices of its transformer, VAEs,
-/// token stems and heads (biases, norms and embeddings left out).
-pub fn world_model_params(c: &WorldModelConfig) -> u64 {
-    let (d, f) = (c.d_model as u64, c.ffn_hidden as u64);
+/// The transformer's attention blocks: a spatial and a temporal one per layer, or STORM's
+/// temporal one.
+fn attention_blocks(c: &WorldModelConfig) -> u64 {
     let per_layer = match c.backbone {
         Backbone::SpatialTemporal => 2,
         Backbone::Storm => 1,
     };
-    let mut n = c.num_layers as u64 * per_layer * (4 * d * d + 2 * d * f);
+    c.num_layers as u64 * per_layer
+}
+
+/// A lower bound on the world model's parameters: the weight matrices of its transformer, VAEs,
+/// token stems and heads (biases, norms and embeddings left out).
+pub fn world_model_params(c: &WorldModelConfig) -> u64 {
+    let (d, f) = (c.d_model as u64, c.ffn_hidden as u64);
+    let mut n = attention_blocks(c) * (4 * d * d + 2 * d * f);
     let a = c.num_actions as u64;
     if c.modules.has_objects() {
         let (o, h, e) = (
@@ -74,11 +80,7 @@ pub fn agent_params(c: &AgentConfig) -> u64 {
 /// encoder's first feature maps, and the key/value cache of an imagination.
 pub fn train_step_floats(c: &WorldModelConfig, t: &TrainSection) -> u64 {
     let tokens = c.tokens_per_step() as u64;
-    let blocks = c.num_layers as u64
-        * match c.backbone {
-            Backbone::SpatialTemporal => 2,
-            Backbone::Storm => 1,
-        };
+    let blocks = attention_blocks(c);
     let (d, f) = (c.d_model as u64, c.ffn_hidden as u64);
     let steps = (t.batch_size * t.batch_length) as u64;
     let mut n = steps * tokens * blocks * (d + f);

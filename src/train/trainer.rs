@@ -278,7 +278,7 @@ impl<'a> Trainer<'a> {
         )?;
         let bar = opts.progress_bar.then(|| {
             let b = indicatif::ProgressBar::new(t.total_steps);
-            b.set_style(progress_style(t.warmup_steps.max(t.batch_length as u64)));
+            b.set_style(progress_style(warm_at(t)));
             b.set_position(meta.env_steps);
             b
         });
@@ -314,7 +314,7 @@ impl<'a> Trainer<'a> {
     pub(super) fn act_and_store(&mut self) -> anyhow::Result<bool> {
         let t = &self.config.train;
         let t0 = Instant::now();
-        let warm = self.replay.len() as u64 >= t.warmup_steps.max(t.batch_length as u64);
+        let warm = self.replay.len() as u64 >= warm_at(t);
         let wm_v = self.wm.as_ref().expect(HELD).valid();
         let space = self.space;
         let (perceived, action) = self.player.act(
@@ -771,6 +771,12 @@ fn train_metrics(
         timers.act / (meta.env_steps - timers.start_steps).max(1) as f64,
     ));
     values
+}
+
+/// The replay size from which env steps owe train steps: the warm-up, and at least one
+/// sequence to sample.
+fn warm_at(t: &crate::config::TrainSection) -> u64 {
+    t.warmup_steps.max(t.batch_length as u64)
 }
 
 /// The progress bar: the rate to one decimal, and no estimate of the time left during the

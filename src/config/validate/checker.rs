@@ -34,6 +34,18 @@ impl Checker {
         self.check(v <= max, key, || format!("must be at most {max} (got {v})"));
     }
 
+    /// `min <= v <= max`: [`at_least`](Self::at_least), then [`at_most`](Self::at_most).
+    pub(super) fn within<T: PartialOrd + std::fmt::Display + Copy>(
+        &mut self,
+        key: &str,
+        v: T,
+        min: T,
+        max: T,
+    ) {
+        self.at_least(key, v, min);
+        self.at_most(key, v, max);
+    }
+
     pub(super) fn positive(&mut self, key: &str, v: f64) {
         self.check(v.is_finite() && v > 0.0, key, || {
             format!("must be a positive number (got {v})")

@@ -22,23 +22,6 @@ pub(super) fn validate_objects(v: &mut Checker, o: &ObjectsSection) {
 }
 
 pub(super) fn validate_world_model(v: &mut Checker, wm: &WorldModelSection) {
-    for (key, val) in [
-        ("world_model.object_categoricals", wm.object_categoricals),
-        ("world_model.object_classes", wm.object_classes),
-        ("world_model.object_hidden", wm.object_hidden),
-        ("world_model.object_embed", wm.object_embed),
-        ("world_model.visual_categoricals", wm.visual_categoricals),
-        ("world_model.visual_classes", wm.visual_classes),
-        ("world_model.visual_channels", wm.visual_channels),
-        ("world_model.visual_stages", wm.visual_stages),
-        ("world_model.d_model", wm.d_model),
-        ("world_model.num_layers", wm.num_layers),
-        ("world_model.num_heads", wm.num_heads),
-        ("world_model.ffn_hidden", wm.ffn_hidden),
-        ("world_model.max_seq_len", wm.max_seq_len),
-    ] {
-        v.at_least(key, val, 1);
-    }
     for (key, val, max) in [
         (
             "world_model.object_categoricals",
@@ -61,9 +44,8 @@ pub(super) fn validate_world_model(v: &mut Checker, wm: &WorldModelSection) {
         ("world_model.num_heads", wm.num_heads, 256),
         ("world_model.ffn_hidden", wm.ffn_hidden, 65_536),
         ("world_model.max_seq_len", wm.max_seq_len, 4096),
-        ("world_model.reward_bins", wm.reward_bins, 4096),
     ] {
-        v.at_most(key, val, max);
+        v.within(key, val, 1, max);
     }
     v.check(
         wm.num_heads == 0 || wm.d_model.is_multiple_of(wm.num_heads),
@@ -77,7 +59,7 @@ pub(super) fn validate_world_model(v: &mut Checker, wm: &WorldModelSection) {
     );
     v.in_range("world_model.unimix", wm.unimix, 0.0, 1.0, true);
     v.in_range("world_model.dropout", wm.dropout, 0.0, 1.0, true);
-    v.at_least("world_model.reward_bins", wm.reward_bins, 2);
+    v.within("world_model.reward_bins", wm.reward_bins, 2, 4096);
     v.check(
         wm.reward_low < wm.reward_high,
         "world_model.reward_high",

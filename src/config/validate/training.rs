@@ -8,12 +8,9 @@ use crate::config::schema::{
 };
 
 pub(super) fn validate_agent(v: &mut Checker, a: &AgentSection) {
-    v.at_least("agent.hidden", a.hidden, 1);
-    v.at_least("agent.layers", a.layers, 1);
-    v.at_least("agent.critic_bins", a.critic_bins, 2);
-    v.at_most("agent.hidden", a.hidden, 65_536);
-    v.at_most("agent.layers", a.layers, 64);
-    v.at_most("agent.critic_bins", a.critic_bins, 4096);
+    v.within("agent.hidden", a.hidden, 1, 65_536);
+    v.within("agent.layers", a.layers, 1, 64);
+    v.within("agent.critic_bins", a.critic_bins, 2, 4096);
     v.check(a.gamma > 0.0 && a.gamma <= 1.0, "agent.gamma", || {
         format!("must be in (0, 1] (got {})", a.gamma)
     });
@@ -60,23 +57,13 @@ pub(super) fn validate_agent(v: &mut Checker, a: &AgentSection) {
 pub(super) fn validate_train(v: &mut Checker, t: &TrainSection, wm: &WorldModelSection) {
     v.at_least("train.total_steps", t.total_steps, 1);
     v.non_negative("train.train_ratio", t.train_ratio);
-    v.at_least("train.batch_size", t.batch_size, 1);
-    v.at_least("train.batch_length", t.batch_length, 2);
-    v.at_least("train.imagine_batch_size", t.imagine_batch_size, 1);
-    v.at_least("train.imagine_context", t.imagine_context, 1);
-    v.at_least("train.imagine_horizon", t.imagine_horizon, 1);
-    v.at_least("train.imagine_every", t.imagine_every, 1);
+    v.within("train.batch_size", t.batch_size, 1, 4096);
+    v.within("train.batch_length", t.batch_length, 2, 1024);
+    v.within("train.imagine_batch_size", t.imagine_batch_size, 1, 65_536);
+    v.within("train.imagine_context", t.imagine_context, 1, 1024);
+    v.within("train.imagine_horizon", t.imagine_horizon, 1, 1024);
+    v.within("train.imagine_every", t.imagine_every, 1, 64);
     v.at_least("train.env_context", t.env_context, 1);
-    for (key, val, max) in [
-        ("train.batch_size", t.batch_size, 4096),
-        ("train.batch_length", t.batch_length, 1024),
-        ("train.imagine_batch_size", t.imagine_batch_size, 65_536),
-        ("train.imagine_context", t.imagine_context, 1024),
-        ("train.imagine_horizon", t.imagine_horizon, 1024),
-        ("train.imagine_every", t.imagine_every, 64),
-    ] {
-        v.at_most(key, val, max);
-    }
     v.at_most("train.replay_capacity", t.replay_capacity, 100_000_000);
     cross::check_windows(v, t, wm);
     v.in_range("train.epsilon", t.epsilon, 0.0, 1.0, false);
