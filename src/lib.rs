@@ -20,6 +20,7 @@ pub mod logging;
 pub mod model;
 pub mod objects;
 pub mod plot;
+pub mod reference;
 pub mod replay;
 pub mod signals;
 pub mod train;

@@ -20,7 +20,7 @@ use crate::model::layers::Mlp;
 use crate::model::losses::TwoHot;
 use crate::model::optim::ClippedAdam;
 use policy::PolicyKind;
-use returns::{LambdaBootstrap, NormStart, ReturnNormalizer, lambda_return};
+use returns::{LambdaBootstrap, NormStart, ReturnNormalizer, ReturnPercentile, lambda_return};
 
 /// What the critic is regressed onto besides its own λ-return (`agent.slow_critic_target`).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -53,6 +53,9 @@ fn legacy_bootstrap() -> LambdaBootstrap {
 }
 fn legacy_norm_start() -> NormStart {
     NormStart::FirstBatch
+}
+fn legacy_percentile() -> ReturnPercentile {
+    ReturnPercentile::Linear
 }
 fn legacy_critic_init() -> CriticInit {
     CriticInit::Zeros
@@ -88,6 +91,8 @@ pub struct AgentConfig {
     pub lambda_bootstrap: LambdaBootstrap,
     #[serde(default = "legacy_norm_start")]
     pub return_norm_start: NormStart,
+    #[serde(default = "legacy_percentile")]
+    pub return_percentile: ReturnPercentile,
     #[serde(default = "legacy_critic_init")]
     pub critic_init: CriticInit,
 }
@@ -118,6 +123,7 @@ impl AgentConfig {
             slow_critic_target: SlowCriticTarget::default(),
             lambda_bootstrap: LambdaBootstrap::default(),
             return_norm_start: NormStart::default(),
+            return_percentile: ReturnPercentile::default(),
             critic_init: CriticInit::default(),
         }
     }
@@ -236,6 +242,24 @@ impl Trajectories {
 }
 
 /// What one actor-critic update reports (metric names as logged).
+/// The actor-critic's loss on imagined trajectories and the quantities it is made of
+/// ([`Agent::objective`]).
+pub struct Objective {
+    /// The total loss `[1]`, on the autodiff graph.
+    pub loss: Tensor<1>,
+    /// λ-returns `[batch, horizon]` of the critic.
+    pub returns: Tensor<2>,
+    /// The critic's second target `[batch, horizon]` (the slow critic's λ-return or value).
+    pub slow_target: Tensor<2>,
+    /// Normalised advantages `[batch, horizon]`.
+    pub advantages: Tensor<2>,
+    /// The return normaliser's scale, max(1, high - low).
+    pub scale: f32,
+    /// Total, policy, value, slow-critic loss, entropy, mean return, mean |advantage|, mean
+    /// reward, on the host.
+    host: Vec<f32>,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct AgentStats {
     pub values: Vec<(&'static str, f32)>,
@@ -272,6 +296,7 @@ impl Agent {
                 config.return_percentile_low,
                 config.return_percentile_high,
                 config.return_norm_start,
+                config.return_percentile,
             ),
             config,
         }
@@ -300,12 +325,9 @@ impl Agent {
         self.nets.actor.forward(features)
     }
 
-    /// One update of actor and critic on imagined trajectories (docs/method.md section 4):
-    /// λ-returns from the critic, REINFORCE with percentile-normalised advantages and an entropy
-    /// bonus, two-hot critic regression to the returns and to the slow critic (its λ-return or
-    /// its value, [`SlowCriticTarget`]), global-norm clipping, Adam, then the slow critic's EMA
-    /// step.
-    pub fn update(&mut self, traj: &Trajectories) -> AgentStats {
+    /// The update's loss on `traj` (with its parts), before the optimiser step; the return
+    /// normaliser takes the batch's returns here. [`update`](Self::update) is this and the step.
+    pub fn objective(&mut self, traj: &Trajectories) -> Objective {
         let cfg = &self.config;
         let [b, l1, f] = traj.features.dims();
         let l = l1 - 1;
@@ -340,6 +362,7 @@ impl Agent {
         let scale = self.normalizer.update(&returns);
         let baseline = values.slice([0..b, 0..l]);
         let advantages = (returns.clone() - baseline).div_scalar(scale).detach();
+        let slow_target_out = slow_target.clone();
 
         let states = features.slice([0..b, 0..l, 0..f]).reshape([b * l, f]);
         let logits = self.nets.actor.forward(states);
@@ -354,6 +377,7 @@ impl Agent {
             None => log_probs,
         };
         let policy_loss = (weights * advantages.clone().reshape([b * l])).mean().neg();
+        let advantages_out = advantages.clone();
 
         let critic_logits = critic_logits
             .reshape([b, l1, bins])
@@ -375,7 +399,7 @@ impl Agent {
                 slow_loss.detach(),
                 entropy.detach().reshape([1]),
                 returns.clone().mean().reshape([1]).detach(),
-                advantages.abs().mean().reshape([1]),
+                advantages.clone().abs().mean().reshape([1]),
                 traj.rewards.clone().mean().reshape([1]).detach(),
             ],
             0,
@@ -384,7 +408,25 @@ impl Agent {
         .convert::<f32>()
         .try_to_vec::<f32>()
         .expect("f32 scalars");
+        Objective {
+            loss,
+            returns,
+            slow_target: slow_target_out,
+            advantages: advantages_out,
+            scale,
+            host,
+        }
+    }
 
+    /// One update of actor and critic on imagined trajectories (docs/method.md section 4):
+    /// λ-returns from the critic, REINFORCE with percentile-normalised advantages and an entropy
+    /// bonus, two-hot critic regression to the returns and to the slow critic (its λ-return or
+    /// its value, [`SlowCriticTarget`]), global-norm clipping, Adam, then the slow critic's EMA
+    /// step.
+    pub fn update(&mut self, traj: &Trajectories) -> AgentStats {
+        let Objective {
+            loss, scale, host, ..
+        } = self.objective(traj);
         // burn's optimiser takes the module by value; the clone shares the parameter tensors.
         let (mut nets, grad_norm) = self.optim.apply(self.nets.clone(), loss);
         nets.slow_critic = ema(
@@ -524,12 +566,14 @@ mod tests {
             "slow_critic_target",
             "lambda_bootstrap",
             "return_norm_start",
+            "return_percentile",
             "critic_init",
         ] {
             json.as_object_mut().unwrap().remove(key);
         }
         let old: AgentConfig = serde_json::from_value(json).unwrap();
         assert_eq!(old.slow_critic_target, SlowCriticTarget::Value);
+        assert_eq!(old.return_percentile, ReturnPercentile::Linear);
         assert_eq!(old.lambda_bootstrap, LambdaBootstrap::Next);
         assert_eq!(old.return_norm_start, NormStart::FirstBatch);
         assert_eq!(old.critic_init, CriticInit::Zeros);

@@ -79,6 +79,9 @@ impl PolicyKind {
     pub fn sample(&self, logits: Tensor<2>) -> Tensor<2, Int> {
         let [n, k] = logits.dims();
         let device = logits.device();
+        if let Some(given) = self.sample_given(logits.clone()) {
+            return given;
+        }
         let u = Tensor::<2>::random([n, k], Distribution::Uniform(1e-6, 1.0 - 1e-6), &device);
         match *self {
             PolicyKind::Categorical(_) => {
@@ -90,6 +93,44 @@ impl PolicyKind {
                 u.lower(p).int()
             }
         }
+    }
+
+    /// [`sample`](Self::sample) by inverse CDF from given draws ([`crate::model::draws`]), one
+    /// uniform per action dimension (one for the categorical, one per key), if draws are given.
+    fn sample_given(&self, logits: Tensor<2>) -> Option<Tensor<2, Int>> {
+        let [n, k] = logits.dims();
+        let dims = match *self {
+            PolicyKind::Categorical(_) => 1,
+            PolicyKind::MultiBinary(keys) => keys,
+        };
+        let uniforms = crate::model::draws::take(n * dims, "an action sample")?;
+        let device = logits.device();
+        let probs = match *self {
+            // Per key, the two classes (up, down) in the reference's order.
+            PolicyKind::MultiBinary(_) => {
+                let p = burn::tensor::activation::sigmoid(logits);
+                Tensor::stack::<3>(vec![p.clone().neg().add_scalar(1.0), p], 2).reshape([n * k, 2])
+            }
+            PolicyKind::Categorical(_) => burn::tensor::activation::softmax(logits, 1),
+        };
+        let classes = probs.dims()[1];
+        let probs = probs
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 probabilities");
+        let picked: Vec<i64> = crate::model::draws::inverse_cdf(&probs, classes, &uniforms)
+            .into_iter()
+            .map(|c| c as i64)
+            .collect();
+        let shape = match *self {
+            PolicyKind::Categorical(_) => [n, 1],
+            PolicyKind::MultiBinary(keys) => [n, keys],
+        };
+        Some(Tensor::from_data(
+            burn::tensor::TensorData::new(picked, shape),
+            &device,
+        ))
     }
 
     /// Samples one action on the host from one row of logits (acting in the environment);

@@ -27,6 +27,20 @@ pub enum NormStart {
     FirstBatch,
 }
 
+/// How the return normaliser reads a percentile of a batch's returns
+/// (`agent.return_percentile`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReturnPercentile {
+    /// The `k`-th smallest return with `k = floor(q n)` (at least the smallest): the reference's
+    /// `torch.kthvalue(returns, int(q * n))`.
+    #[default]
+    KthValue,
+    /// Linear interpolation between the two nearest ranks: DreamerV3's `jnp.percentile`
+    /// (numpy's default method).
+    Linear,
+}
+
 /// λ-returns over an imagined trajectory:
 /// `R_t = r_t + γ c_t ((1 - λ) v + λ R_{t+1})`, `R_H = v_H` (bootstrap from the critic at the
 /// horizon), with `v = v_t` ([`LambdaBootstrap::Current`], the reference) or `v_{t+1}`
@@ -76,19 +90,33 @@ pub struct ReturnNormalizer {
     decay: f32,
     low_q: f32,
     high_q: f32,
+    /// Normalisers in checkpoints from before this option interpolated.
+    #[serde(default = "legacy_percentile")]
+    method: ReturnPercentile,
     /// EMAs of the low and high percentiles; `None` until the first update sets them to its
     /// percentiles ([`NormStart::FirstBatch`]), 0 from the start with [`NormStart::Zero`].
     pub low: Option<f32>,
     pub high: Option<f32>,
 }
 
+fn legacy_percentile() -> ReturnPercentile {
+    ReturnPercentile::Linear
+}
+
 impl ReturnNormalizer {
-    pub fn new(decay: f32, low_q: f32, high_q: f32, start: NormStart) -> Self {
+    pub fn new(
+        decay: f32,
+        low_q: f32,
+        high_q: f32,
+        start: NormStart,
+        method: ReturnPercentile,
+    ) -> Self {
         let zero = (start == NormStart::Zero).then_some(0.0);
         Self {
             decay,
             low_q,
             high_q,
+            method,
             low: zero,
             high: zero,
         }
@@ -108,7 +136,10 @@ impl ReturnNormalizer {
             return self.scale();
         }
         v.sort_by(f32::total_cmp);
-        let (lo, hi) = (percentile(&v, self.low_q), percentile(&v, self.high_q));
+        let (lo, hi) = (
+            percentile(&v, self.low_q, self.method),
+            percentile(&v, self.high_q, self.method),
+        );
         let d = self.decay;
         self.low = Some(self.low.map_or(lo, |x| d * x + (1.0 - d) * lo));
         self.high = Some(self.high.map_or(hi, |x| d * x + (1.0 - d) * hi));
@@ -124,8 +155,15 @@ impl ReturnNormalizer {
     }
 }
 
-/// Linear-interpolated quantile `q` of sorted values (numpy's default method).
-fn percentile(sorted: &[f32], q: f32) -> f32 {
+/// The quantile `q` of sorted values, read as `method` says.
+fn percentile(sorted: &[f32], q: f32, method: ReturnPercentile) -> f32 {
+    if method == ReturnPercentile::KthValue {
+        // `int(q * n)` in the reference is a Python float (double) product: q's shortest
+        // decimal (0.95, not the f32 0.949999988) times n in f64, or 0.95 x 40 would give 37.
+        let q = format!("{q}").parse::<f64>().unwrap_or(q as f64);
+        let k = (q * sorted.len() as f64).floor() as usize;
+        return sorted[k.clamp(1, sorted.len()) - 1];
+    }
     let pos = q * (sorted.len() - 1) as f32;
     let (i, frac) = (pos.floor() as usize, pos.fract());
     let j = (i + 1).min(sorted.len() - 1);
@@ -182,8 +220,29 @@ mod tests {
     }
 
     #[test]
+    fn the_reference_percentile_is_the_kth_smallest_with_k_floor_q_n() {
+        let sorted: Vec<f32> = (1..=40).map(|i| i as f32).collect();
+        // torch.kthvalue(x, int(0.05 * 40)) = the 2nd smallest; int(0.95 * 40) = 38.
+        assert_eq!(percentile(&sorted, 0.05, ReturnPercentile::KthValue), 2.0);
+        assert_eq!(percentile(&sorted, 0.95, ReturnPercentile::KthValue), 38.0);
+        // numpy: 0.05 x 39 = 1.95 -> between the 2nd and 3rd.
+        assert!((percentile(&sorted, 0.05, ReturnPercentile::Linear) - 2.95).abs() < 1e-5);
+        // Too few returns for int(q n) >= 1 (where the reference fails): the smallest.
+        assert_eq!(
+            percentile(&sorted[..5], 0.05, ReturnPercentile::KthValue),
+            1.0
+        );
+    }
+
+    #[test]
     fn normalizer_ema_and_floor() {
-        let mut n = ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::FirstBatch);
+        let mut n = ReturnNormalizer::new(
+            0.99,
+            0.05,
+            0.95,
+            NormStart::FirstBatch,
+            ReturnPercentile::Linear,
+        );
         let returns: Vec<f32> = (0..=100).map(|i| i as f32).collect();
         let s = n.update(&t2(returns, [1, 101]));
         assert!((s - 90.0).abs() < 1e-4, "{s}");
@@ -192,14 +251,21 @@ mod tests {
         assert!((n.low.unwrap() - 4.95).abs() < 1e-4);
         assert!((n.high.unwrap() - 94.05).abs() < 1e-3);
         assert!((s - 89.1).abs() < 1e-3, "{s}");
-        let mut small = ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::FirstBatch);
+        let mut small = ReturnNormalizer::new(
+            0.99,
+            0.05,
+            0.95,
+            NormStart::FirstBatch,
+            ReturnPercentile::Linear,
+        );
         assert_eq!(small.update(&t2(vec![0.1, 0.2], [1, 2])), 1.0);
     }
 
     #[test]
     fn normalizer_from_zero_grows_slowly() {
         // The reference's start: EMAs at 0, so the first batch moves them by 1% only.
-        let mut n = ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::Zero);
+        let mut n =
+            ReturnNormalizer::new(0.99, 0.05, 0.95, NormStart::Zero, ReturnPercentile::Linear);
         assert_eq!(n.scale(), 1.0);
         let returns: Vec<f32> = (0..=100).map(|i| i as f32).collect();
         assert_eq!(n.update(&t2(returns.clone(), [1, 101])), 1.0);

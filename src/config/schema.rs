@@ -269,7 +269,7 @@ pub use crate::model::ModuleSelection as Modules;
 
 /// The actor-critic's options where the paper's text and the code behind its scores differ;
 /// the agent's own types, documented there.
-pub use crate::agent::returns::{LambdaBootstrap, NormStart};
+pub use crate::agent::returns::{LambdaBootstrap, NormStart, ReturnPercentile};
 pub use crate::agent::{CriticInit, SlowCriticTarget};
 /// How replay stores object features (`f32`, the reference; `f16`, half the memory).
 pub use crate::replay::Precision as ReplayPrecision;
@@ -391,6 +391,9 @@ pub struct AgentSection {
     pub lambda_bootstrap: LambdaBootstrap,
     /// Where the percentile EMAs start: `"zero"` (the reference) or `"first_batch"`.
     pub return_norm_start: NormStart,
+    /// How a batch's percentile is read: `"kth_value"` (the k-th smallest return, k =
+    /// floor(q n): the reference) or `"linear"` (interpolated: DreamerV3).
+    pub return_percentile: ReturnPercentile,
     /// The critic's output layer: `"random"` (the reference) or `"zeros"` (DreamerV3).
     pub critic_init: CriticInit,
 }
@@ -416,6 +419,7 @@ impl Default for AgentSection {
             slow_critic_target: a.slow_critic_target,
             lambda_bootstrap: a.lambda_bootstrap,
             return_norm_start: a.return_norm_start,
+            return_percentile: a.return_percentile,
             critic_init: a.critic_init,
         }
     }

@@ -143,6 +143,24 @@ fn sample_one_hot<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
     let shape = log_probs.shape();
     let classes = shape[D - 1];
     let rows = shape.num_elements() / classes;
+    if let Some(uniforms) = super::draws::take(rows, "a latent sample") {
+        let device = log_probs.device();
+        let probs = log_probs
+            .exp()
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 probabilities");
+        let mut onehot = vec![0f32; rows * classes];
+        for (r, c) in super::draws::inverse_cdf(&probs, classes, &uniforms)
+            .into_iter()
+            .enumerate()
+        {
+            onehot[r * classes + c] = 1.0;
+        }
+        return Tensor::<2>::from_data(TensorData::new(onehot, [rows, classes]), &device)
+            .reshape(shape);
+    }
     if !on_flex_f32(&log_probs) {
         return burn_one_hot(log_probs.exp(), rows, classes).reshape(shape);
     }

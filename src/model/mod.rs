@@ -6,7 +6,8 @@
 //! - configuration: [`config`] (every size and hyperparameter, the module selection and the
 //!   backbone), [`error`];
 //! - encoders and decoders: [`object_vae`] (the object MLP VAE), [`visual_vae`] (the CNN VAE),
-//!   [`latent`] (categorical latents: unimix, straight-through samples, KL terms);
+//!   [`latent`] (categorical latents: unimix, straight-through samples, KL terms), [`draws`]
+//!   (uniforms given from outside for those samples, for the parity tests);
 //! - the sequence model: [`stems`] (latent + action tokens), [`transformer`] (spatial and
 //!   temporal attention blocks, the key/value cache), [`heads`] (dynamics, reward and
 //!   termination), [`layers`] (the MLP and feed-forward building blocks);
@@ -39,6 +40,7 @@
 //! ```
 
 pub mod config;
+pub mod draws;
 pub mod error;
 pub mod heads;
 pub mod kernels;

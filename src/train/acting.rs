@@ -172,6 +172,22 @@ impl ActingHistory {
         rng: &mut ChaCha8Rng,
         greedy: bool,
     ) -> (u64, Option<Latents>) {
+        let (logits, kept) = self.policy_logits(wm, agent, obs);
+        let action = agent.config.policy.sample_host(&logits, greedy, rng);
+        (action, kept)
+    }
+
+    /// The policy's logits for observation `obs` given the history (what [`step`](Self::step)
+    /// samples from), with the observation's sample where the history keeps samples.
+    ///
+    /// # Panics
+    /// With an empty history (see [`step`](Self::step)).
+    pub fn policy_logits(
+        &self,
+        wm: &WorldModel,
+        agent: &Agent,
+        obs: &Observation,
+    ) -> (Vec<f32>, Option<Latents>) {
         let device = obs
             .frames
             .as_ref()
@@ -232,9 +248,8 @@ impl ActingHistory {
             .convert::<f32>()
             .try_to_vec::<f32>()
             .expect("f32 logits");
-        let action = agent.config.policy.sample_host(&logits, greedy, rng);
         let kept = (self.mode == ActingContext::Cached).then_some(current);
-        (action, kept)
+        (logits, kept)
     }
 
     /// Appends a step to the history: the observation, or its posterior sample (`latents`

@@ -86,6 +86,7 @@ pub fn agent_config(c: &Config, feature_dim: usize, space: ActionSpace) -> Agent
         slow_critic_target: a.slow_critic_target,
         lambda_bootstrap: a.lambda_bootstrap,
         return_norm_start: a.return_norm_start,
+        return_percentile: a.return_percentile,
         critic_init: a.critic_init,
     }
 }

@@ -1012,6 +1012,7 @@ mod tests {
             0.05,
             0.95,
             crate::agent::returns::NormStart::Zero,
+            crate::agent::returns::ReturnPercentile::KthValue,
         );
         let mut m = Meta::fresh(
             String::new(),
