@@ -5,6 +5,11 @@
         --model small --frame 420 320 --resize nearest --k-max 16 --out /tmp/cutie-export
     python models/cutie/export.py --cutie-src /path/to/Cutie --random-weights --seed 0 ...
 
+A checkpoint is loaded strictly (weights.py): a plain state_dict, or one under "weights",
+"network", "model" or "state_dict"; a missing, unexpected or misshapen tensor stops the export,
+naming it. The manifest records the sha256 of the weights the graphs hold (`source.
+weights_sha256`: every tensor of the network in name order), which check.py compares.
+
 The graphs are torch wrapper modules (wrappers.py) around the sub-modules of Cutie's own
 `CUTIE` network, imported from the checkout given with --cutie-src (Cutie is not on PyPI).
 Before exporting, every wrapper is compared with Cutie's own code path (CUTIE.encode_mask,
@@ -27,6 +32,7 @@ import torch.nn.functional as F
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+import weights  # noqa: E402
 import wrappers as W  # noqa: E402
 
 OPSET = 18
@@ -236,6 +242,8 @@ def main():
 
     t0 = time.time()
     net, cfg = W.load_cutie(a.cutie_src, a.model, a.checkpoint, a.seed)
+    digest = weights.weights_sha256(net)
+    print(f"weights sha256 {digest}")
     dims = W.dims_of(net, cfg)
     print(f"Cutie-{a.model}: {sum(p.numel() for p in net.parameters()) / 1e6:.1f} M parameters "
           f"({'random, seed %d' % a.seed if a.random_weights else a.checkpoint}); "
@@ -313,6 +321,7 @@ def main():
             "random_weights": bool(a.random_weights),
             "model": a.model,
             "seed": a.seed,
+            "weights_sha256": digest,
         },
         "exporter": versions(),
     }

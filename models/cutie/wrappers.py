@@ -75,7 +75,14 @@ def cutie_config(src, model):
 
 def load_cutie(src, model="small", checkpoint=None, seed=0):
     """Returns (network, cfg). Without a checkpoint the weights are torch's default init under
-    torch.manual_seed(seed) (deterministic for a given torch version)."""
+    torch.manual_seed(seed) (deterministic for a given torch version).
+
+    A checkpoint is loaded strictly (weights.py), not with Cutie's `load_weights`: that one
+    loads non-strictly, so a wrapped checkpoint ({"network": state_dict, ...}) or another
+    model's left every tensor at its random init and the export said nothing. Cutie's released
+    weights are a plain state_dict; its trainer's checkpoints hold one under "weights"."""
+    import weights
+
     add_cutie_to_path(src)
     from cutie.model.cutie import CUTIE
 
@@ -84,8 +91,13 @@ def load_cutie(src, model="small", checkpoint=None, seed=0):
     with _no_imagenet_download():
         net = CUTIE(cfg)
     if checkpoint:
-        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        net.load_weights(state)
+        state, layout = weights.load_state(
+            checkpoint, expected="Cutie's weights: a state_dict (as cutie-small-mega.pth), or "
+            'one under "weights", "network", "model" or "state_dict"')
+        # Cutie's load_weights pads a single-object checkpoint's mask encoder with random
+        # weights; an export must not hold random parts, so that is refused as a shape mismatch.
+        weights.strict_load(net, state, checkpoint)
+        print(f"{checkpoint}: {layout}, {len(state)} tensors, all loaded")
     return net.eval(), cfg
 
 

@@ -5,6 +5,10 @@
         --size 1024 --k-max 8 --out /tmp/sam2-export
     python models/sam2/export.py --config sam2.1_hiera_s --random-weights --seed 0 --size 512 ...
 
+The checkpoint is loaded strictly (models/cutie/weights.py): {"model": state_dict} as the
+released checkpoints are, or a plain state_dict; a missing, unexpected or misshapen tensor stops
+the export, naming it. The manifest records the sha256 of the weights the graphs hold.
+
 The graphs are torch wrapper modules (wrappers.py) around the modules of the official `sam2`
 package (pip install sam2==1.1.0), built as SAM2VideoPredictor builds them
 (build_sam2_video_predictor, default post-processing options) with image_size = --size: every
@@ -27,6 +31,8 @@ import torch.nn.functional as F
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+sys.path.insert(1, str(HERE.parent / "cutie"))
+import weights  # noqa: E402  (models/cutie/weights.py: strict loading, the weights' hash)
 import wrappers as W  # noqa: E402
 
 OPSET = 18
@@ -53,10 +59,10 @@ def parse():
     p.add_argument("--out", required=True)
     p.add_argument("--tolerance", type=float, default=1e-3)
     p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--prompt-mem-mask", action="store_true",
-                   help="give the prompt graph a second output, mem_mask [K, S, S]: the mask "
-                        "the official predictor encodes into an annotation frame's memory "
-                        "(a proposed contract addition; the current host refuses it)")
+    p.add_argument("--object-score-bias", type=float, default=0.0, metavar="B",
+                   help="add B to the object-score head's last bias (random weights only: seed 0 "
+                        "at 512 gives every object a logit of about -0.05, all absent; see "
+                        "models/README.md); recorded in the manifest for check.py")
     p.add_argument("--no-postprocessing", action="store_true",
                    help="build without build_sam2's apply_postprocessing overrides (dynamic "
                         "multimask via stability on single-mask outputs: the prompt graph)")
@@ -117,8 +123,7 @@ class Scenario:
             masks = random_masks(self.gen, K, S, empty=(1,) if i == 0 else ())
             score = torch.where(masks.flatten(1).amax(1) > 0, 10.0, -10.0)
             mems.append(self.m["encode_memory"](vf, masks, score))
-            ptr = self.m["prompt"](vf, hr0, hr1, masks)
-            ptrs.append(ptr[0] if isinstance(ptr, tuple) else ptr)
+            ptrs.append(self.m["prompt"](vf, hr0, hr1, masks))
         while len(ptrs) < P:
             ptrs.append(ptrs[len(ptrs) % len(mems)] + 0.1 * torch.randn(ptrs[0].shape, generator=self.gen))
         img, (vf, hr0, hr1) = self.image()
@@ -156,12 +161,12 @@ def check_against_upstream(model, mods, S, seed):
     hr = [hr0.expand(K, -1, -1, -1), hr1.expand(K, -1, -1, -1)]
     up = model._use_mask_as_output(vf.expand(K, -1, -1, -1), hr, masks[:, None])
     got = mods["prompt"](vf, hr0, hr1, masks)
-    got = got if isinstance(got, tuple) else (got,)
-    rows.append(("prompt", "obj_ptr", max_diff(got[0], up[5])))
-    if len(got) > 1:  # the mask propagate_in_video_preflight encodes from pred_masks (= up[3])
-        hi = F.interpolate(up[3], size=(S, S), mode="bilinear", align_corners=False)[:, 0]
-        want = (hi > 0).float() if model.binarize_mask_from_pts_for_mem_enc else torch.sigmoid(hi)
-        rows.append(("prompt", "mem_mask", max_diff(got[1], want)))
+    rows.append(("prompt", "obj_ptr", max_diff(got, up[5])))
+    # The mask propagate_in_video_preflight encodes from pred_masks (= up[3]), against the
+    # formula the host implements (wrappers.prompt_memory_mask).
+    hi = F.interpolate(up[3], size=(S, S), mode="bilinear", align_corners=False)[:, 0]
+    want = (hi > 0).float() if model.binarize_mask_from_pts_for_mem_enc else torch.sigmoid(hi)
+    rows.append(("prompt", "memory_mask", max_diff(W.prompt_memory_mask(model, masks), want)))
     # encode_memory == _encode_new_memory(sigmoid logits)
     logits = torch.randn(K, 1, S, S, generator=gen) * 5
     score = torch.tensor([2.0, -1.0, 0.5])[:K, None]
@@ -181,7 +186,6 @@ def check_against_upstream(model, mods, S, seed):
         sc = torch.where(m_t.flatten(1).amax(1) > 0, 10.0, -10.0)
         mm = mods["encode_memory"](v_t, m_t, sc)
         ptr = mods["prompt"](v_t, h0_t, h1_t, m_t)
-        ptr = ptr[0] if isinstance(ptr, tuple) else ptr
         store[t] = (mm, ptr)
         key = "cond_frame_outputs" if t in cond else "non_cond_frame_outputs"
         out[key][t] = {"maskmem_features": mm, "maskmem_pos_enc": [pos_enc.expand(K, -1, -1, -1)],
@@ -264,7 +268,12 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     S, g = a.size, a.size // 16
     t0 = time.time()
-    model = W.load_sam2(a.config, a.checkpoint, a.seed, S, not a.no_postprocessing)
+    if a.object_score_bias and not a.random_weights:
+        sys.exit("--object-score-bias is for random weights (testing), not a checkpoint")
+    model = W.load_sam2(a.config, a.checkpoint, a.seed, S, not a.no_postprocessing,
+                        a.object_score_bias)
+    digest = weights.weights_sha256(model)
+    print(f"weights sha256 {digest}")
     print(f"SAM2 {a.config} at {S}x{S} (h = w = {g}): "
           f"{sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters "
           f"({'random, seed %d' % a.seed if a.random_weights else a.checkpoint}); "
@@ -274,10 +283,8 @@ def main():
         "memory_attention": W.MemoryAttention(model, g).eval(),
         "decode": W.Decode(model).eval(),
         "encode_memory": W.EncodeMemory(model).eval(),
-        "prompt": W.Prompt(model, a.prompt_mem_mask).eval(),
+        "prompt": W.Prompt(model).eval(),
     }
-    if a.prompt_mem_mask:
-        IO["prompt"] = (IO["prompt"][0], ["obj_ptr", "mem_mask"])
     failed = []
     print("wrappers vs SAM2Base's own methods (K=3): max abs diff")
     for gname, o, d in check_against_upstream(model, mods, S, a.seed + 1):
@@ -340,6 +347,8 @@ def main():
             "config": a.config,
             "seed": a.seed,
             "postprocessing": not a.no_postprocessing,
+            "object_score_bias": a.object_score_bias,
+            "weights_sha256": digest,
         },
         "exporter": versions(),
     }

@@ -28,9 +28,11 @@ def config_path(name):
     return f"configs/{folder}/{name}.yaml"
 
 
-def load_sam2(config, checkpoint=None, seed=0, size=1024, postprocessing=True):
+def load_sam2(config, checkpoint=None, seed=0, size=1024, postprocessing=True,
+              object_score_bias=0.0):
     """The SAM2VideoPredictor of `config` at input size `size` on the CPU (its weights are the
-    checkpoint's, or torch's default init under torch.manual_seed(seed)). The graphs and the
+    checkpoint's, or torch's default init under torch.manual_seed(seed)), plus
+    `object_score_bias` on the object-score head (testing random weights). The graphs and the
     official predictor are both built this way, so random weights agree."""
     from sam2.build_sam import build_sam2_video_predictor
 
@@ -43,9 +45,29 @@ def load_sam2(config, checkpoint=None, seed=0, size=1024, postprocessing=True):
         f"++model.memory_attention.layer.cross_attention.feat_sizes=[{g},{g}]",
     ]
     torch.manual_seed(seed)
-    model = build_sam2_video_predictor(config_path(config), ckpt_path=checkpoint, device="cpu",
+    # Built without ckpt_path: build_sam's loader takes checkpoint["model"] (a bare KeyError for
+    # a plain state_dict); the weights are loaded strictly below instead.
+    model = build_sam2_video_predictor(config_path(config), ckpt_path=None, device="cpu",
                                        mode="eval", hydra_overrides_extra=overrides,
                                        apply_postprocessing=postprocessing)
+    if checkpoint:
+        import weights  # models/cutie/weights.py
+
+        state, layout = weights.load_state(
+            checkpoint, wrappers=("model",),
+            expected='SAM2 weights: {"model": state_dict} as the released sam2.1_*.pt are, or '
+            "a plain state_dict")
+        weights.strict_load(model, state, checkpoint)
+        print(f"{checkpoint}: {layout}, {len(state)} tensors, all loaded")
+    if object_score_bias:
+        # Random weights give every object-score logit about the same value (seed 0 at 512:
+        # -0.05 for every object and frame), so every object is absent and a comparison passes
+        # on all-zero features. A bias on the head's last layer makes objects present; the
+        # export records it and check.py builds the official predictor with the same one.
+        head = model.sam_mask_decoder.pred_obj_score_head
+        last = head.layers[-1] if hasattr(head, "layers") else head
+        with torch.no_grad():
+            last.bias += object_score_bias
     # Warm the sine position-encoding caches eagerly (the exporter must not fill them).
     with torch.no_grad():
         model.forward_image(torch.zeros(1, 3, size, size))
@@ -217,32 +239,31 @@ class EncodeMemory(nn.Module):
         return feats
 
 
+def prompt_memory_mask(model, mask):
+    """The mask SAM2VideoPredictor encodes into an annotation frame's memory, from the binary
+    mask [K, S, S]: _use_mask_as_output's low-resolution logits (mask x20 - 10, antialiased
+    bilinear to S/4), upsampled bilinearly to S as propagate_in_video_preflight does, then
+    binarised (> 0) when the model binarises masks from prompts (the predictor's
+    post-processing default), else through a sigmoid. What the host computes itself
+    (src/objects/sam2.rs); export.py compares this with upstream's own path."""
+    s = mask.shape[-1]
+    hi = mask.unsqueeze(1) * 20.0 - 10.0
+    low = F.interpolate(hi, size=(s // 4, s // 4), mode="bilinear", align_corners=False,
+                        antialias=True)
+    up = F.interpolate(low, size=(s, s), mode="bilinear", align_corners=False)[:, 0]
+    if model.binarize_mask_from_pts_for_mem_enc:
+        return (up > 0).to(mask.dtype)
+    return torch.sigmoid(up)
+
+
 class Prompt(nn.Module):
     """The pointer of SAM2Base._use_mask_as_output: the SAM heads on the raw feature with
     mask_downsample(mask) as the dense prompt (single-mask output, as upstream), gated by its own
-    object score inside the heads and then by the mask holding any pixel.
+    object score inside the heads and then by the mask holding any pixel."""
 
-    With mem_mask=True it also returns the mask SAM2VideoPredictor encodes into the annotation
-    frame's memory (not in models/README.md yet): _use_mask_as_output's low-resolution logits
-    (mask x20 - 10, antialiased bilinear to S/4), upsampled bilinearly to S as
-    propagate_in_video_preflight does, then binarised (> 0) when the model binarises masks from
-    prompts (the predictor's post-processing default), else passed through a sigmoid -- in both
-    cases a probability for encode_memory."""
-
-    def __init__(self, model, mem_mask=False):
+    def __init__(self, model):
         super().__init__()
         self.model = model
-        self.mem_mask = mem_mask
-
-    def memory_mask(self, mask):
-        s = mask.shape[-1]
-        hi = mask.unsqueeze(1) * 20.0 - 10.0
-        low = F.interpolate(hi, size=(s // 4, s // 4), mode="bilinear", align_corners=False,
-                            antialias=True)
-        up = F.interpolate(low, size=(s, s), mode="bilinear", align_corners=False)[:, 0]
-        if self.model.binarize_mask_from_pts_for_mem_enc:
-            return (up > 0).to(mask.dtype)
-        return torch.sigmoid(up)
 
     def forward(self, vision_feat, high_res_0, high_res_1, mask):
         model = self.model
@@ -257,6 +278,4 @@ class Prompt(nn.Module):
             if model.fixed_no_obj_ptr:
                 ptr = appearing * ptr
             ptr = ptr + (1 - appearing) * model.no_obj_ptr
-        if self.mem_mask:
-            return ptr, self.memory_mask(mask)
         return ptr
