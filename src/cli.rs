@@ -49,6 +49,9 @@ pub enum Command {
     /// The game side of Hollow Knight (run it on the game machine): serves the trainer over
     /// TCP, captures the game window, presses and releases keys, tails the event mod's log.
     HkBridge(commands::hk_bridge::HkBridgeArgs),
+    /// Bring a checkpoint of the reference (weipu-zhang/OC-STORM) into octorm: its weights
+    /// through the documented name map, as a run directory that `octorm eval` plays.
+    ImportReference(commands::import_reference::ImportReferenceArgs),
 }
 
 /// The process entry point: parses arguments, runs, prints errors, picks the exit code
@@ -92,6 +95,7 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Devices(args) => commands::devices::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::ImportReference(args) => commands::import_reference::run(args),
         Command::Plot(args) => commands::plot::run(args),
         Command::Bench(BenchCommand::WorldModel(args)) => commands::bench::world_model(args),
         Command::Bench(BenchCommand::Extractor(args)) => commands::bench::extractor(args),

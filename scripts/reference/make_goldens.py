@@ -93,6 +93,12 @@ def parse_args():
     p.add_argument("--imagine-context", type=int, default=2)
     p.add_argument("--imagine-horizon", type=int, default=4)
     p.add_argument("--env-context", type=int, default=3)
+    p.add_argument(
+        "--state-dict",
+        type=Path,
+        help="instead of goldens: save the (one) agent's freshly built state dict here with "
+        "torch.save, as the reference's train.py saves a checkpoint (for import-reference's test)",
+    )
     return p.parse_args()
 
 
@@ -611,6 +617,17 @@ def main():
     run_on_cpu(torch)
     commit = reference_commit(args.reference_src)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.state_dict is not None:
+        if not args.agent or len(args.agent) != 1:
+            sys.exit("--state-dict takes one --agent")
+        torch.manual_seed(args.seed)
+        wm, ac, _, _ = build(torch, args, args.agent[0])
+        sd = {f"world_model.{n}": t for n, t in wm.state_dict().items()}
+        sd.update({f"actor_critic.{n}": t for n, t in ac.state_dict().items()})
+        args.state_dict.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(sd, args.state_dict)
+        print(f"agents/{args.agent[0]}: {len(sd)} tensors -> {args.state_dict}")
+        return
     for agent_name in args.agent or AGENTS:
         torch.manual_seed(args.seed)
         rng = np.random.default_rng(args.seed)

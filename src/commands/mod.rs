@@ -9,6 +9,7 @@ pub mod env;
 pub mod eval;
 pub mod extract;
 pub mod hk_bridge;
+pub mod import_reference;
 pub mod plot;
 pub mod train;
 

@@ -8,6 +8,7 @@
 //! `octorm import-reference` writes an octorm checkpoint from them, and `tests/parity.rs` loads
 //! the reference's recorded weights this way before comparing every number it computed.
 
+pub mod import;
 pub mod names;
 
 use crate::agent::{ActorCritic, AgentConfig};
@@ -28,7 +29,7 @@ pub enum ImportError {
     #[error("the reference's {reference} (for octorm's {octorm}) is missing")]
     Missing { octorm: String, reference: String },
     #[error(
-        "the reference's {reference} has shape {found:?}, but octorm's {octorm} needs {needs:?} from it (the config's sizes differ from the reference model's)"
+        "the reference's {reference} has shape {found:?} where octorm's {octorm} needs {needs:?} (the config's sizes differ from the reference model's)"
     )]
     Shape {
         octorm: String,
@@ -168,7 +169,12 @@ fn convert(
             let rows = parts[0].0[0];
             for (p, n) in parts.iter().zip(names) {
                 if p.0[0] != rows || needs.len() != 2 || p.0[1] * 3 != needs[1] {
-                    return Err(shape_error(octorm, n, &[p.0[1], p.0[0]], needs));
+                    return Err(shape_error(
+                        octorm,
+                        n,
+                        &[p.0[1], p.0[0]],
+                        &[needs.get(1).map_or(0, |c| c / 3), needs[0]],
+                    ));
                 }
             }
             let cols = parts[0].0[1];
@@ -183,7 +189,12 @@ fn convert(
         Source::TransposedRows(name, order) => {
             let (shape, v) = matrix(name)?;
             if shape[0] != order.len() {
-                return Err(shape_error(octorm, name, &[shape[1], shape[0]], needs));
+                return Err(shape_error(
+                    octorm,
+                    name,
+                    &[shape[1], shape[0]],
+                    &[needs[1], needs[0]],
+                ));
             }
             let cols = shape[1];
             let mut out = Vec::with_capacity(v.len());
@@ -194,12 +205,19 @@ fn convert(
         }
     };
     if shape != needs {
-        let found = match source {
-            Source::Same(_) => shape,
-            // Name the reference tensor's own (untransposed) shape.
-            _ => shape.iter().rev().copied().collect(),
+        // Both shapes as the reference stores them (a Linear's weight `[out, in]`).
+        let (found, needs) = match source {
+            Source::Same(_) => (shape, needs.to_vec()),
+            Source::Qkv(_) => (
+                shape.iter().rev().copied().collect(),
+                vec![needs[1] / 3, needs[0]],
+            ),
+            _ => (
+                shape.iter().rev().copied().collect(),
+                needs.iter().rev().copied().collect(),
+            ),
         };
-        return Err(shape_error(octorm, &reference, &found, needs));
+        return Err(shape_error(octorm, &reference, &found, &needs));
     }
     Ok(values)
 }
