@@ -13,9 +13,11 @@
 //! results do not depend on the thread count.
 //!
 //! [`batch_norm_silu`] takes burn's own [`BatchNorm`] module (parameters, running statistics
-//! and checkpoints are unchanged) and follows its forward exactly: training statistics with
-//! the biased variance where the device is autodiff and the layer trains, the running
-//! statistics otherwise, and the same momentum update. Other backends and dtypes, and inference
+//! and checkpoints are unchanged) and follows its forward: training statistics with the biased
+//! variance where the device is autodiff and the layer trains, the running statistics
+//! otherwise, and the same momentum update, except that the running variance takes the
+//! unbiased variance as torch does (see [`batch_norm_silu`]). Other backends and dtypes train
+//! through burn's `batch_norm_train` with the same update; inference elsewhere, and inference
 //! statistics on an autodiff device (a frozen layer), run burn's `silu(norm.forward(x))`.
 
 use super::autodiff::{NormState, norm_backward, norm_with_stats};
@@ -245,28 +247,47 @@ impl<B: Backend + FusedBatchNormSilu, C: CheckpointStrategy> FusedBatchNormSilu 
 
 /// `silu(norm.forward(x))`, fused on flex (see the module doc); burn's own ops elsewhere.
 ///
+/// In training the running variance moves towards the batch's unbiased variance (`n / (n - 1)`
+/// times the biased one that normalises, `n` values per channel), as torch's `BatchNorm2d` and
+/// so the reference do; burn's `BatchNorm` takes the biased one, a difference the parity test
+/// (`tests/parity.rs`) found in the statistics imagination and acting normalise with.
+///
 /// # Shapes
 /// - `x`: `[batch, channels, height, width]`
 /// - output: the same
 pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
     let device = x.device();
-    let [_, channels, _, _] = x.dims();
-    if !on_flex_f32_with(&x, &norm.gamma.val()) || channels != norm.gamma.dims()[0] {
-        return silu(norm.forward(x));
-    }
+    let [b, channels, h, w] = x.dims();
+    let fused = on_flex_f32_with(&x, &norm.gamma.val()) && channels == norm.gamma.dims()[0];
     let train = device.is_autodiff() && norm.training.is_enabled();
     if train {
-        let (y, mean, variance) = <Dispatch as FusedBatchNormSilu>::batch_norm_silu_train(
-            x.into_dispatch(),
-            norm.gamma.val().into_dispatch(),
-            norm.beta.val().into_dispatch(),
-            norm.epsilon,
-        );
-        let (mean, variance) = (
-            Tensor::<1>::from_dispatch(mean),
-            Tensor::<1>::from_dispatch(variance),
-        );
-        // The running statistics move as burn's `BatchNorm::forward_train` moves them.
+        let (y, mean, variance) = if fused {
+            let (y, mean, variance) = <Dispatch as FusedBatchNormSilu>::batch_norm_silu_train(
+                x.into_dispatch(),
+                norm.gamma.val().into_dispatch(),
+                norm.beta.val().into_dispatch(),
+                norm.epsilon,
+            );
+            (
+                Tensor::<4>::from_dispatch(y),
+                Tensor::<1>::from_dispatch(mean),
+                Tensor::<1>::from_dispatch(variance),
+            )
+        } else {
+            let r = burn::tensor::module::batch_norm_train(
+                x,
+                norm.gamma.val(),
+                norm.beta.val(),
+                norm.epsilon,
+            );
+            (silu(r.output), r.mean, r.variance)
+        };
+        let n = b * h * w;
+        let unbiased = if n > 1 {
+            variance.mul_scalar(n as f64 / (n - 1) as f64)
+        } else {
+            variance
+        };
         let m = norm.momentum;
         let update = |state: &burn::module::RunningState<Tensor<1>>, batch: Tensor<1>| {
             let running = state.value_sync().to_device(&device);
@@ -278,10 +299,10 @@ pub fn batch_norm_silu(norm: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
             );
         };
         update(&norm.running_mean, mean);
-        update(&norm.running_var, variance);
-        return Tensor::<4>::from_dispatch(y);
+        update(&norm.running_var, unbiased);
+        return y;
     }
-    if device.is_autodiff() {
+    if !fused || device.is_autodiff() {
         // Inference statistics on the training device (a frozen layer): whether a gradient
         // flows through cannot be read off the input (`is_require_grad` is false for tracked
         // intermediates), so burn's ops carry it. octorm's layers never freeze.
@@ -466,14 +487,20 @@ mod tests {
     }
 
     /// Forward, running statistics and every gradient against burn's ops, for odd and even
-    /// planes, batch 1 and a larger batch, and planes of one pixel.
+    /// planes, batch 1 and a larger batch, and planes of one pixel. burn's running variance
+    /// moves towards the biased variance, ours (torch's) the unbiased one.
     #[test]
     fn training_mode_matches_burn() {
         let device = Device::flex().autodiff();
         device.seed(3);
         for [b, c, h, w] in [[1, 3, 5, 7], [6, 8, 4, 4], [33, 4, 1, 1], [2, 16, 9, 8]] {
             let norm = layer(c, &device);
-            let reference = norm.clone();
+            // A clone shares the running statistics: burn's copy gets its own.
+            let mut reference = norm.clone();
+            reference.running_mean =
+                burn::module::RunningState::new(norm.running_mean.value_sync());
+            reference.running_var = burn::module::RunningState::new(norm.running_var.value_sync());
+            let var0 = norm.running_var.value_sync();
             let x = Tensor::<4>::random([b, c, h, w], Distribution::Normal(0.7, 2.0), &device)
                 .require_grad();
             // A weighting so the gradient is not the same everywhere.
@@ -482,11 +509,23 @@ mod tests {
             let theirs = silu(reference.forward(x.clone()));
             let err = rel_err(ours.clone().inner(), theirs.clone().inner());
             assert!(err < 1e-5, "forward {b}x{c}x{h}x{w}: {err}");
+            let (m, n) = (norm.momentum, b * h * w);
+            let kept = var0.mul_scalar(1.0 - m);
+            let burn_var = reference.running_var.value_sync();
+            let correction = if n > 1 {
+                n as f64 / (n - 1) as f64
+            } else {
+                1.0
+            };
+            let unbiased = kept.clone() + (burn_var - kept).mul_scalar(correction);
             for (a, r) in [
-                (&norm.running_mean, &reference.running_mean),
-                (&norm.running_var, &reference.running_var),
+                (
+                    norm.running_mean.value_sync(),
+                    reference.running_mean.value_sync(),
+                ),
+                (norm.running_var.value_sync(), unbiased),
             ] {
-                let err = rel_err(a.value_sync(), r.value_sync());
+                let err = rel_err(a, r);
                 assert!(err < 1e-5, "running statistics {b}x{c}x{h}x{w}: {err}");
             }
             let g_ours = (ours * weights.clone()).sum().backward();
