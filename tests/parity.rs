@@ -239,7 +239,9 @@ impl Report {
                 Tol::Elementwise(rel, abs) => rel * b.abs() + abs,
                 Tol::Scaled(rel, abs) => rel * scale + abs,
             };
-            if !(d <= allowed) && worst.is_none() {
+            // NaN fails too.
+            let within = d <= allowed;
+            if !within && worst.is_none() {
                 worst = Some((i, a, b));
             }
             max_abs = max_abs.max(d);
@@ -743,9 +745,9 @@ fn check_acting(g: &Golden, r: &mut Report) {
     let actions = g.values("batch/actions");
     let mut history = ActingHistory::new(n, ActingContext::Reencode);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    for i in 0..n {
+    for (i, &a) in actions.iter().enumerate().take(n) {
         // The first step of an episode is NOOP whatever is chosen, as the goldens record it.
-        let a = actions[i] as u64;
+        let a = a as u64;
         history.step(&wm, &agent, step(i), &mut rng, |_| Choice::Given(a));
     }
     // The reference's acting draws: the context's and the current step's posteriors, then the

@@ -12,8 +12,11 @@
 use std::cell::RefCell;
 use std::collections::VecDeque;
 
+/// Named blocks of uniforms, in the order they are taken.
+type Queue = VecDeque<(String, Vec<f32>)>;
+
 thread_local! {
-    static GIVEN: RefCell<Option<VecDeque<(String, Vec<f32>)>>> = const { RefCell::new(None) };
+    static GIVEN: RefCell<Option<Queue>> = const { RefCell::new(None) };
 }
 
 /// Draws given to this thread until dropped (see the module doc).
