@@ -23,6 +23,7 @@ pub mod plot;
 pub mod reference;
 pub mod replay;
 pub mod signals;
+pub mod suite;
 pub mod train;
 pub mod video;
 

@@ -1,0 +1,1 @@
+//! (in progress: the suite's executor part)
