@@ -237,6 +237,16 @@ pub struct OnnxSection {
     /// Intra-op threads per graph; 0 lets ONNX Runtime choose (one per core).
     pub threads: usize,
     pub provider: OnnxProvider,
+    /// Cutie: restart the frame counters before the first episode as before every other one
+    /// (octorm's earlier behaviour). Off (OC-STORM's): the prompt flows into the first episode,
+    /// whose memory frames fall one frame earlier; only later episode starts clear.
+    pub cutie_reset_after_prompt: bool,
+    /// SAM2: keep the memory in float32. Off (upstream's): each frame's memory is rounded to
+    /// bfloat16, as `SAM2VideoPredictor` stores it.
+    pub sam2_fp32_memory: bool,
+    /// SAM2: encode an annotation frame's memory from its binary mask. Off (upstream's): from
+    /// the mask's round trip (x20 - 10, antialiased to a quarter, bilinear back, `> 0`).
+    pub sam2_binary_prompt_mask: bool,
     /// Whether the command's compute device (`--device`) is a GPU, for `provider = "auto"`; set
     /// by `train` and `eval`, never read from a config. `None` (commands without `--device`:
     /// `extract`, `bench extractor`): the extractor is the only computation, so `"auto"` takes

@@ -1,9 +1,12 @@
 //! Cutie as ONNX graphs, with its inference state in the host, as Cutie's `InferenceCore` runs
 //! it under OC-STORM (the contract and the step are in `models/README.md`, section "Cutie").
 //!
-//! The annotation frames become the permanent memory once, when the extractor is built. Each
-//! episode then starts with an empty working memory; a frame is memorised every `mem_every`
-//! steps into a FIFO of `max_working_frames`; the top-k readout (inside the `readout` graph)
+//! The annotation frames become the permanent memory once, when the extractor is built. The
+//! first episode continues from the prompt, as OC-STORM's does (it clears the memory only when
+//! an episode ends, so its first episode's frame counter runs on from the annotation frames);
+//! every later episode starts with an empty working memory and restarted counters
+//! (`objects.onnx.cutie_reset_after_prompt` restarts them before the first episode too). A
+//! frame is memorised every `mem_every` steps into a FIFO of `max_working_frames`; the top-k readout (inside the `readout` graph)
 //! reads permanent and working memory together. The object feature is the object
 //! transformer's first `feature_queries` queries after its last block, zero when the object wins
 //! no pixel of the attention-guidance mask.
@@ -98,6 +101,9 @@ pub struct CutieExtractor {
     t: i64,
     last_mem_t: i64,
     stagger: Vec<i64>,
+    /// No frame tracked since the prompt: a reset now is the first episode's start, which
+    /// OC-STORM never clears (see the module comment).
+    fresh: bool,
     describe: String,
 }
 
@@ -314,7 +320,7 @@ impl CutieExtractor {
         let (cs, c, q) = (dims.sensory, dims.embed, dims.queries);
         let graphs = CutieGraphs::load(&mut backend, section, &manifest, model_dir, &dims, k)?;
         let describe = format!(
-            "cutie ({}, {} objects, {}x{} input, {} annotation frames, mem every {}, {} working frames, {})",
+            "cutie ({}, {} objects, {}x{} input, {} annotation frames, mem every {}, {} working frames, {}, {})",
             model_dir.display(),
             k,
             rh,
@@ -322,6 +328,11 @@ impl CutieExtractor {
             set.frames.len(),
             inference.mem_every,
             inference.max_working_frames,
+            if section.cutie_reset_after_prompt {
+                "counters reset after the prompt"
+            } else {
+                "first episode continues the prompt"
+            },
             backend.describe()
         );
         let mut me = Self {
@@ -345,12 +356,15 @@ impl CutieExtractor {
             t: -1,
             last_mem_t: 0,
             stagger: stagger_set(inference.mem_every, inference.stagger_updates),
+            fresh: true,
             describe,
         };
         for a in &set.frames {
             me.prompt(&a.frame, &a.mask)?;
         }
-        me.reset_state();
+        if section.cutie_reset_after_prompt {
+            me.reset_state();
+        }
         Ok(me)
     }
 
@@ -518,6 +532,7 @@ impl CutieExtractor {
     }
 
     fn step(&mut self, frame: &Frame) -> Result<ObjectFrame, OnnxError> {
+        self.fresh = false;
         self.t += 1;
         let d = self.t - self.last_mem_t;
         let k = self.k();
@@ -594,7 +609,11 @@ impl ObjectExtractor for CutieExtractor {
     }
 
     fn reset(&mut self) {
-        self.reset_state();
+        // Callers reset at every episode start, the first included; OC-STORM resets at every
+        // episode end, so the first start is no reset there.
+        if !self.fresh {
+            self.reset_state();
+        }
     }
 
     fn extract(&mut self, frame: &Frame) -> Result<ObjectFrame, ExtractError> {
