@@ -15,12 +15,19 @@ is replaced at run time by one returning the frames resized exactly as octorm re
 (bilinear to S x S, ImageNet-normalised), so both sides see the same pixels. The masks are
 nearest-resized to S x S as octorm does (the predictor then uses them as they are).
 
-Known differences between the two sides, by design of the predictor (see the report of the
-export task): the predictor stores spatial memories in bfloat16 (--fp32-memory keeps them in
-float32 by resolving `torch.bfloat16` to float32 inside sam2_video_predictor only); and it
-encodes an annotation frame's memory from its own low-resolution copy of the mask (mask x20-10,
-antialiased x1/4 down, bilinear x4 up, binarised when post-processing is on), where octorm feeds
-the binary mask itself.
+octorm follows the predictor by default: memories rounded to bfloat16, an annotation frame's
+memory encoded from the mask's round trip (x20-10, antialiased x1/4 down, bilinear x4 up,
+binarised). --fp32-memory keeps memories in float32 on both sides (the predictor by resolving
+`torch.bfloat16` to float32 inside sam2_video_predictor only; octorm with
+objects.onnx.sam2_fp32_memory); --binary-prompt-mask encodes the binary mask on both sides (the
+predictor's memory encoder is handed the binary mask on the annotation frames; octorm with
+objects.onnx.sam2_binary_prompt_mask).
+
+Random weights: every object-score logit is then about the same (seed 0 at 512: -0.05), so every
+object is absent and a comparison passes on all-zero features. An export made with
+--object-score-bias B (export.py; recorded in its manifest) has B added to the object-score
+head's last bias, and the predictor here is built with the same B, so objects are present and
+their pointers are compared. The network's weights are hashed and compared with the manifest.
 
 octorm side: `octorm extract --frames DIR --features OUT.jsonl --set objects.extractor=sam2
 --set objects.model_dir=EXPORT [--set objects.annotations=ANN]`. Prints per frame the presence
@@ -41,6 +48,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(1, str(HERE.parent / "cutie"))
 import hostio  # noqa: E402  (models/cutie/hostio.py: frames, annotations, octorm, comparison)
+import weights  # noqa: E402  (models/cutie/weights.py)
 import wrappers as W  # noqa: E402
 
 
@@ -58,7 +66,9 @@ def parse():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--tolerance", type=float, default=1e-3)
     p.add_argument("--fp32-memory", action="store_true",
-                   help="keep the predictor's spatial memories in float32 (upstream: bfloat16)")
+                   help="keep spatial memories in float32 on both sides (upstream: bfloat16)")
+    p.add_argument("--binary-prompt-mask", action="store_true",
+                   help="encode annotation frames' memory from the binary mask on both sides")
     p.add_argument("--quiet", action="store_true")
     return p.parse_args()
 
@@ -72,7 +82,7 @@ class _Float32ForBfloat16:
 
 
 class OfficialSam2:
-    def __init__(self, manifest, checkpoint, fp32_memory):
+    def __init__(self, manifest, checkpoint, fp32_memory, binary_prompt_mask):
         import sam2.sam2_video_predictor as vp
 
         source = manifest["source"]
@@ -85,9 +95,12 @@ class OfficialSam2:
         self.S = manifest["resolution"][0]
         self.vp = vp
         self.predictor = W.load_sam2(source.get("config", "sam2.1_hiera_s"), ckpt, seed, self.S,
-                                     source.get("postprocessing", True))
+                                     source.get("postprocessing", True),
+                                     float(source.get("object_score_bias", 0.0)))
+        weights.check_hash(self.predictor, source, "the official predictor")
         if fp32_memory:
             vp.torch = _Float32ForBfloat16()
+        self.binary_prompt_mask = binary_prompt_mask
         self.mean = torch.tensor(W.IMAGENET_MEAN).view(3, 1, 1)
         self.std = torch.tensor(W.IMAGENET_STD).view(3, 1, 1)
 
@@ -107,6 +120,24 @@ class OfficialSam2:
 
         self.vp.load_video_frames = load_video_frames
         p = self.predictor
+        if self.binary_prompt_mask:
+            # propagate_in_video_preflight encodes each object's annotation frames in turn
+            # (object 0's frames 0..n-1, then object 1's, ...), batch 1: hand its encoder the
+            # binary mask as logits (+1 / -1, binarised > 0) instead of the round trip.
+            original, calls = p._run_memory_encoder, [0]
+            binary = [torch.from_numpy(hostio.prep_ids(ids, (S, S))) for _, ids in annotations]
+
+            def memory_encoder(inference_state, frame_idx, batch_size, high_res_masks,
+                               object_score_logits, is_mask_from_pts):
+                if is_mask_from_pts and frame_idx < n:
+                    obj = calls[0] // n
+                    calls[0] += 1
+                    m = (binary[frame_idx] == obj + 1).float()[None, None]
+                    high_res_masks = m * 2 - 1
+                return original(inference_state, frame_idx, batch_size, high_res_masks,
+                                object_score_logits, is_mask_from_pts)
+
+            p._run_memory_encoder = memory_encoder
         state = p.init_state(video_path="octorm frames")
         t0 = time.time()
         for i, (_, ids) in enumerate(annotations):
@@ -145,20 +176,30 @@ def main():
     paths = hostio.frame_paths(a.frames)
     print(f"{len(annotations)} annotation frames, {len(paths)} frames, K = {k} ({', '.join(names)}); "
           f"S = {manifest['resolution'][0]}; memories in "
-          f"{'float32 (--fp32-memory)' if a.fp32_memory else 'bfloat16 (as upstream)'}")
+          f"{'float32 (--fp32-memory)' if a.fp32_memory else 'bfloat16 (as upstream)'}; "
+          f"annotation memory from the "
+          f"{'binary mask (--binary-prompt-mask)' if a.binary_prompt_mask else 'round trip (as upstream)'}; "
+          f"object-score bias {manifest['source'].get('object_score_bias', 0.0)}")
     if len(annotations) + len(paths) < manifest["inference"]["max_obj_ptrs"]:
         print("note: the video is shorter than max_obj_ptrs; upstream then divides pointer "
               "offsets by (frames - 1), the graphs by (max_obj_ptrs - 1)")
 
-    ref = OfficialSam2(manifest, a.checkpoint, a.fp32_memory)
+    ref = OfficialSam2(manifest, a.checkpoint, a.fp32_memory, a.binary_prompt_mask)
     reference, times, _ = ref.run(annotations, [hostio.load_rgb(p) for p in paths], k)
     print(f"official PyTorch ({a.threads} threads): {np.mean(times) * 1000:.0f} ms per tracked "
           f"frame (median {np.median(times) * 1000:.0f})")
 
     if not hostio.octorm_has_features(a.octorm):
         sys.exit(f"{a.octorm} extract has no --features yet: cannot compare")
+    extra = []
+    if a.fp32_memory:
+        extra += ["--set", "objects.onnx.sam2_fp32_memory=true"]
+    if a.binary_prompt_mask:
+        extra += ["--set", "objects.onnx.sam2_binary_prompt_mask=true"]
     records, dt = hostio.run_octorm(a.octorm, a.config, a.frames, a.export, a.annotations,
-                                    "sam2", a.out, a.threads)
+                                    "sam2", a.out, a.threads, extra)
+    present = sum(int(p.sum()) for p, _ in reference)
+    print(f"the official predictor finds {present} of {len(reference) * k} object-frames present")
     print(f"octorm: {dt:.1f} s for {len(records)} frames (prompt and start-up included)")
     ok = hostio.compare(reference, records, names, a.tolerance, verbose=not a.quiet)
     sys.exit(0 if ok else 1)

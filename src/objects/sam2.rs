@@ -9,6 +9,14 @@
 //! The object feature is the 256-d object pointer, zero when the object-score logit is not
 //! positive. OC-STORM itself has no SAM2 extractor: this pairing is the paper's alternative.
 //!
+//! As upstream (and by default): every frame's memory is rounded to bfloat16 when it is
+//! stored, as `SAM2VideoPredictor` stores `maskmem_features`
+//! (`objects.onnx.sam2_fp32_memory` keeps float32); an annotation frame's memory is encoded
+//! from the mask's round trip through the prompt path, x20 - 10, antialiased bilinear down to
+//! S/4, bilinear back up to S, `> 0` (`objects.onnx.sam2_binary_prompt_mask` encodes the binary
+//! mask itself). The pointer and the ±10 object score of an annotation frame come from the
+//! binary mask either way, as upstream's.
+//!
 //! Every frame adds a memory, and every memory frame's temporal position moves one step back,
 //! so `memory_attention`'s memory and pointer inputs are rebuilt once a frame (and after a
 //! reset), and bound once; the frame's features go from graph to graph as `ort` tensors (on CUDA,
@@ -83,6 +91,10 @@ pub struct Sam2Extractor {
     memory_rebuilds: usize,
     /// Index of the next frame.
     next_index: i64,
+    /// Round each stored memory to bfloat16 (upstream's storage).
+    bf16_memory: bool,
+    /// Encode an annotation frame's memory from its binary mask, not from the round trip.
+    binary_prompt_mask: bool,
     describe: String,
 }
 
@@ -184,12 +196,22 @@ impl Sam2Extractor {
         )?;
         let prompt_graph = load("prompt", &[vision, hr0, hr1, mask], &[ptr])?;
         let describe = format!(
-            "sam2 ({}, {} objects, {s}x{s} input, {} conditioning frames, {} memory frames, {} pointers, {})",
+            "sam2 ({}, {} objects, {s}x{s} input, {} conditioning frames, {} memory frames, {} pointers, {} memory, {} prompt masks for memory, {})",
             model_dir.display(),
             k,
             set.frames.len(),
             inference.num_maskmem,
             inference.max_obj_ptrs,
+            if section.sam2_fp32_memory {
+                "fp32"
+            } else {
+                "bf16"
+            },
+            if section.sam2_binary_prompt_mask {
+                "binary"
+            } else {
+                "round-trip"
+            },
             backend.describe()
         );
         let mut me = Self {
@@ -209,6 +231,8 @@ impl Sam2Extractor {
             memory_stale: true,
             memory_rebuilds: 0,
             next_index: 0,
+            bf16_memory: !section.sam2_fp32_memory,
+            binary_prompt_mask: section.sam2_binary_prompt_mask,
             describe,
         };
         for a in &set.frames {
@@ -266,7 +290,15 @@ impl Sam2Extractor {
         graph.bind("object_score", score)?;
         let out = graph.run(&[("maskmem", &[k, mem, g, g], Place::Host)])?;
         self.memory_stale = true;
-        Ok(out.into_iter().next().expect("one output"))
+        let maskmem = out.into_iter().next().expect("one output");
+        if !self.bf16_memory {
+            return Ok(maskmem);
+        }
+        let rounded = onnx::host(&maskmem)?
+            .iter()
+            .map(|&x| round_bf16(x))
+            .collect();
+        onnx::tensor(&[k, mem, g, g], rounded)
     }
 
     /// One annotation frame: a conditioning frame with given masks.
@@ -283,6 +315,11 @@ impl Sam2Extractor {
                 }
             })
             .collect();
+        let memory_masks = if self.binary_prompt_mask {
+            None
+        } else {
+            Some(onnx::tensor(&[k, s, s], prompt_memory_masks(&masks, k, s))?)
+        };
         let masks = onnx::tensor(&[k, s, s], masks)?;
         let pd = self.dims.pointer;
         let graph = &mut self.prompt_graph;
@@ -292,7 +329,11 @@ impl Sam2Extractor {
         graph.bind("mask", &masks)?;
         let out = graph.run(&[("obj_ptr", &[k, pd], Place::Host)])?;
         let ptr = out.into_iter().next().expect("one output");
-        let maskmem = self.memorise(&feats, &masks, &onnx::tensor(&[k], score)?)?;
+        let maskmem = self.memorise(
+            &feats,
+            memory_masks.as_ref().unwrap_or(&masks),
+            &onnx::tensor(&[k], score)?,
+        )?;
         self.conditioning.push(Memory {
             maskmem,
             ptr,
@@ -438,6 +479,100 @@ impl Sam2Extractor {
     }
 }
 
+/// `x` rounded to the nearest bfloat16 (ties to even), as a float32: what
+/// `tensor.to(torch.bfloat16)` keeps (NaN stays NaN).
+fn round_bf16(x: f32) -> f32 {
+    if x.is_nan() {
+        return x;
+    }
+    let b = x.to_bits();
+    f32::from_bits(b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000)
+}
+
+/// Rows (or columns) of PyTorch's antialiased bilinear resize from `src` to `dst` samples
+/// (`interpolate(..., mode="bilinear", antialias=True, align_corners=False)`): per output
+/// sample the first source index and the normalised triangle-filter weights, computed in
+/// float32 in upstream's order.
+fn antialias_taps(dst: usize, src: usize) -> Vec<(usize, Vec<f32>)> {
+    let scale = src as f32 / dst as f32;
+    let (support, invscale) = if scale >= 1.0 {
+        (scale, 1.0 / scale)
+    } else {
+        (1.0, 1.0)
+    };
+    (0..dst)
+        .map(|i| {
+            let center = scale * (i as f32 + 0.5);
+            // Truncation toward zero, as C++'s static_cast<int64_t>.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64).min(src as i64) as usize;
+            let mut w: Vec<f32> = (lo..hi)
+                .map(|j| {
+                    let x = ((j as f32 - center + 0.5) * invscale).abs();
+                    if x < 1.0 { 1.0 - x } else { 0.0 }
+                })
+                .collect();
+            let total: f32 = w.iter().sum();
+            if total != 0.0 {
+                w.iter_mut().for_each(|v| *v /= total);
+            }
+            (lo, w)
+        })
+        .collect()
+}
+
+/// Antialiased bilinear resize of one `sh x sw` plane to `dh x dw`: along rows first, then
+/// along columns, each output the weighted sum of its taps in order.
+fn antialiased(src: &[f32], sh: usize, sw: usize, dh: usize, dw: usize) -> Vec<f32> {
+    let cols = antialias_taps(dw, sw);
+    let rows = antialias_taps(dh, sh);
+    let mut across = vec![0.0f32; sh * dw];
+    for y in 0..sh {
+        for (x, (lo, w)) in cols.iter().enumerate() {
+            across[y * dw + x] = w
+                .iter()
+                .enumerate()
+                .map(|(j, &wj)| src[y * sw + lo + j] * wj)
+                .fold(0.0, |acc, v| acc + v);
+        }
+    }
+    let mut out = vec![0.0f32; dh * dw];
+    for (y, (lo, w)) in rows.iter().enumerate() {
+        for x in 0..dw {
+            out[y * dw + x] = w
+                .iter()
+                .enumerate()
+                .map(|(j, &wj)| across[(lo + j) * dw + x] * wj)
+                .fold(0.0, |acc, v| acc + v);
+        }
+    }
+    out
+}
+
+/// The masks upstream encodes into an annotation frame's memory, from binary masks `[K, S, S]`:
+/// `_use_mask_as_output`'s low-resolution logits (x20 - 10, antialiased to S/4), upsampled
+/// bilinearly to S as `propagate_in_video_preflight` does, binarised (`> 0`) as the predictor's
+/// post-processing (`binarize_mask_from_pts_for_mem_enc`) does. A thin part of an object can
+/// vanish and a corner round off on the way, which is the point: the memory upstream attends to
+/// is this mask's.
+fn prompt_memory_masks(masks: &[f32], k: usize, s: usize) -> Vec<f32> {
+    let q = s / 4;
+    let mut out = vec![0.0f32; k * s * s];
+    let mut up = vec![0.0f32; s * s];
+    for o in 0..k {
+        let logits: Vec<f32> = masks[o * s * s..(o + 1) * s * s]
+            .iter()
+            .map(|&m| m * 20.0 - 10.0)
+            .collect();
+        let low = antialiased(&logits, s, s, q, q);
+        onnx::bilinear(&low, q, q, s, s, &mut up);
+        for (d, &v) in out[o * s * s..(o + 1) * s * s].iter_mut().zip(&up) {
+            *d = if v > 0.0 { 1.0 } else { 0.0 };
+        }
+    }
+    out
+}
+
 impl ObjectExtractor for Sam2Extractor {
     fn names(&self) -> &[String] {
         &self.names
@@ -470,5 +605,51 @@ impl ObjectExtractor for Sam2Extractor {
         .into_iter()
         .map(Graph::take_timing)
         .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_rounds_to_nearest_even() {
+        assert_eq!(round_bf16(1.0), 1.0);
+        // 1 + 2^-8 lies halfway between 1 and 1 + 2^-7: ties go to the even mantissa, 1.
+        assert_eq!(round_bf16(1.0 + 2f32.powi(-8)), 1.0);
+        assert_eq!(round_bf16(1.0 + 3.0 * 2f32.powi(-8)), 1.0 + 2f32.powi(-6));
+        assert_eq!(round_bf16(-0.1), -0.100097656);
+        assert!(round_bf16(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn antialiased_quarter_weights_are_the_triangle_filter() {
+        // Downsampling x4: 8 taps with weights (1, 3, 5, 7, 7, 5, 3, 1) / 32 inside; at the
+        // border the taps outside are dropped and the rest renormalised.
+        let taps = antialias_taps(4, 16);
+        assert_eq!(taps[1].0, 2);
+        let inner: Vec<f32> = taps[1].1.iter().map(|w| w * 32.0).collect();
+        assert_eq!(inner, [1.0, 3.0, 5.0, 7.0, 7.0, 5.0, 3.0, 1.0]);
+        let border: Vec<f32> = taps[0].1.iter().map(|w| w * 28.0).collect();
+        assert_eq!(taps[0].0, 0);
+        for (got, want) in border.iter().zip([5.0, 7.0, 7.0, 5.0, 3.0, 1.0]) {
+            assert!((got - want).abs() < 1e-5, "{border:?}");
+        }
+    }
+
+    #[test]
+    fn the_prompt_round_trip_keeps_a_block_and_drops_a_speck() {
+        let s = 32;
+        let mut masks = vec![0.0f32; 2 * s * s];
+        for y in 8..24 {
+            for x in 8..24 {
+                masks[y * s + x] = 1.0;
+            }
+        }
+        masks[s * s + 16 * s + 16] = 1.0; // one pixel: -10 wins every average around it
+        let out = prompt_memory_masks(&masks, 2, s);
+        assert_eq!(out[16 * s + 16], 1.0);
+        assert_eq!(out[2 * s + 2], 0.0);
+        assert!(out[s * s..].iter().all(|&v| v == 0.0));
     }
 }
