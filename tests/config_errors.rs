@@ -198,7 +198,7 @@ fn zero_episodes_or_repetitions_are_usage_errors() {
             "extractor",
             "--config",
             "toy/catch.toml",
-            "--frames",
+            "--timed",
             "0",
         ],
     ] {

@@ -174,6 +174,16 @@ fn shipped_configs_need_no_checkout_and_a_missing_set_says_how_to_record_one() {
     );
     assert_eq!(run.code, 0, "stderr: {}", run.stderr);
     assert!(dir.path().join("ex/extract.gif").is_file());
+    // A real frame folder: extract checks it before it builds the extractor.
+    std::fs::create_dir_all(dir.path().join("frames")).unwrap();
+    std::fs::copy(
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/onnx/sequence/00000.png"
+        ),
+        dir.path().join("frames/00000.png"),
+    )
+    .unwrap();
     let run = common::octorm_env(
         dir.path(),
         &[
@@ -181,7 +191,7 @@ fn shipped_configs_need_no_checkout_and_a_missing_set_says_how_to_record_one() {
             "--config",
             "hollow_knight/mawlek.toml",
             "--frames",
-            ".",
+            "frames",
             "--out",
             "hk",
         ],

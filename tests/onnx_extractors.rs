@@ -37,13 +37,13 @@ struct Episodes {
     reset_before: Vec<usize>,
 }
 
-/// Runs `extractor` over the fixture sequence and compares every frame with the golden.
-fn check_against_golden(extractor: &mut dyn ObjectExtractor, model: &str) {
+/// Runs `extractor` over the fixture sequence and compares every frame with the golden
+/// `model/golden_file`.
+fn check_against_golden(extractor: &mut dyn ObjectExtractor, model: &str, golden_file: &str) {
     let dir = fixture();
-    let golden: Golden = serde_json::from_str(
-        &std::fs::read_to_string(dir.join(model).join("golden.json")).unwrap(),
-    )
-    .unwrap();
+    let golden: Golden =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(model).join(golden_file)).unwrap())
+            .unwrap();
     let episodes: Episodes =
         serde_json::from_str(&std::fs::read_to_string(dir.join("sequence/episodes.json")).unwrap())
             .unwrap();
@@ -97,7 +97,20 @@ fn cutie_host_reproduces_the_python_reference() {
     let mut e = CutieExtractor::new(&set, &fixture().join("cutie"), &OnnxSection::default())
         .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
     assert_eq!(e.feature_dim(), 64);
-    check_against_golden(&mut e, "cutie");
+    check_against_golden(&mut e, "cutie", "golden.json");
+}
+
+/// The option restarts the counters before the first episode as before every other one.
+#[test]
+fn cutie_host_resets_after_the_prompt_when_asked() {
+    let set = annotations();
+    let section = OnnxSection {
+        cutie_reset_after_prompt: true,
+        ..OnnxSection::default()
+    };
+    let mut e = CutieExtractor::new(&set, &fixture().join("cutie"), &section)
+        .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
+    check_against_golden(&mut e, "cutie", "golden-reset-after-prompt.json");
 }
 
 #[test]
@@ -106,7 +119,21 @@ fn sam2_host_reproduces_the_python_reference() {
     let mut e = Sam2Extractor::new(&set, &fixture().join("sam2"), &OnnxSection::default())
         .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
     assert_eq!(e.feature_dim(), 16);
-    check_against_golden(&mut e, "sam2");
+    check_against_golden(&mut e, "sam2", "golden.json");
+}
+
+/// float32 memory and binary prompt masks, the options, against their own golden.
+#[test]
+fn sam2_host_keeps_fp32_memory_and_binary_prompt_masks_when_asked() {
+    let set = annotations();
+    let section = OnnxSection {
+        sam2_fp32_memory: true,
+        sam2_binary_prompt_mask: true,
+        ..OnnxSection::default()
+    };
+    let mut e = Sam2Extractor::new(&set, &fixture().join("sam2"), &section)
+        .unwrap_or_else(|e| panic!("{}", error_chain(&e)));
+    check_against_golden(&mut e, "sam2", "golden-fp32-binary.json");
 }
 
 /// Runs the host over the fixture sequence and returns, after each frame, how often its memory
@@ -149,9 +176,12 @@ fn cutie_rebuilds_its_memory_bank_only_when_the_memory_changes() {
     )
     .unwrap();
     let (mut expected, mut want) = (0, Vec::new());
-    let (mut changed, mut working, mut t, mut last_mem_t) = (true, 0, -1i64, 0i64);
+    // The first episode continues from the prompt (OC-STORM's default): its counters stand at
+    // the last annotation frame, a memory frame.
+    let n = set.frames.len() as i64;
+    let (mut changed, mut working, mut t, mut last_mem_t) = (true, 0, n - 1, n - 1);
     for i in 0..40 {
-        if episodes.reset_before.contains(&i) {
+        if i > 0 && episodes.reset_before.contains(&i) {
             (t, last_mem_t) = (-1, 0);
             changed |= working > 0;
             working = 0;
@@ -169,7 +199,8 @@ fn cutie_rebuilds_its_memory_bank_only_when_the_memory_changes() {
         want.push(expected);
     }
     assert_eq!(got, want);
-    // The sequence memorises six frames and resets once with a non-empty working memory.
+    // The sequence memorises seven frames (4, 9, ..., 29, 35) and resets once with a
+    // non-empty working memory (before frame 30, right after 29 joined it).
     assert_eq!(got.last(), Some(&8));
 }
 
@@ -391,27 +422,23 @@ fn a_broken_export_is_an_error_naming_what_is_wrong() {
     assert!(run.stderr.contains("annotation set"), "{}", run.stderr);
 }
 
-/// `octorm extract --frames --features` (what `models/*/check.py` compares against upstream)
-/// writes what the host computes: the golden features of the first episode.
-#[test]
-fn extract_writes_the_features_of_a_frame_folder() {
+/// Runs `octorm extract` with the Cutie fixture on the frames `frames_args` name and checks
+/// that it writes the golden features of both episodes.
+fn extract_matches_the_golden(frames_args: &[&str]) -> common::Run {
     let dir = fixture();
     let out = tempfile::tempdir().unwrap();
     let features = out.path().join("features.jsonl");
-    let run = extract_with(
-        "cutie",
-        &dir.join("cutie"),
-        &[
-            "--frames",
-            dir.join("sequence").to_str().unwrap(),
-            "--features",
-            features.to_str().unwrap(),
-            "--set",
-            "objects.names=[\"red_disc\", \"blue_square\", \"green_diamond\"]",
-            "--set",
-            &format!("objects.annotations={}", dir.join("annotations").display()),
-        ],
-    );
+    let annotations = format!("objects.annotations={}", dir.join("annotations").display());
+    let mut args = frames_args.to_vec();
+    args.extend([
+        "--features",
+        features.to_str().unwrap(),
+        "--set",
+        "objects.names=[\"red_disc\", \"blue_square\", \"green_diamond\"]",
+        "--set",
+        &annotations,
+    ]);
+    let run = extract_with("cutie", &dir.join("cutie"), &args);
     assert_eq!(run.code, 0, "{}", run.stderr);
     let golden: Golden =
         serde_json::from_str(&std::fs::read_to_string(dir.join("cutie/golden.json")).unwrap())
@@ -422,9 +449,10 @@ fn extract_writes_the_features_of_a_frame_folder() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     assert_eq!(lines.len(), golden.frames.len());
-    // The folder is one episode; the golden resets before frame 30.
-    for (i, (line, want)) in lines.iter().zip(&golden.frames).take(30).enumerate() {
+    // The golden resets before frame 30.
+    for (i, (line, want)) in lines.iter().zip(&golden.frames).enumerate() {
         assert_eq!(line["frame"], i);
+        assert_eq!(line["episode"], u64::from(i >= 30), "frame {i}");
         let present: Vec<bool> = serde_json::from_value(line["present"].clone()).unwrap();
         assert_eq!(present, want.present, "frame {i}");
         let got: Vec<Vec<f32>> = serde_json::from_value(line["features"].clone()).unwrap();
@@ -432,6 +460,90 @@ fn extract_writes_the_features_of_a_frame_folder() {
             assert!((g - w).abs() < 1e-4, "frame {i}: {g} vs {w}");
         }
     }
+    run
+}
+
+/// `octorm extract --frames --episode-starts --features` (what `models/*/check.py` compares
+/// against upstream) writes what the host computes, the reset included.
+#[test]
+fn extract_writes_the_features_of_a_frame_folder() {
+    let seq = fixture().join("sequence");
+    let run = extract_matches_the_golden(&[
+        "--frames",
+        seq.to_str().unwrap(),
+        "--episode-starts",
+        "0,30",
+    ]);
+    assert!(
+        run.stdout.contains("2 episode(s) starting at 0,30"),
+        "{}",
+        run.stdout
+    );
+    // Frames per second with a decimal, so a slow extractor does not print 0.
+    let line = run
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("extracted"))
+        .unwrap();
+    let fps = line.rsplit(": ").next().unwrap().split(' ').next().unwrap();
+    assert!(fps.contains('.'), "{line}");
+}
+
+/// A folder of subfolders is one episode per subfolder, in name order.
+#[test]
+fn extract_takes_one_episode_per_subfolder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let seq = fixture().join("sequence");
+    for i in 0..40 {
+        let (sub, j) = if i < 30 { ("a", i) } else { ("b", i - 30) };
+        let d = tmp.path().join(sub);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::copy(
+            seq.join(format!("{i:05}.png")),
+            d.join(format!("{j:05}.png")),
+        )
+        .unwrap();
+    }
+    extract_matches_the_golden(&["--frames", tmp.path().to_str().unwrap()]);
+}
+
+/// The frame folder is checked before the model is built: a missing one is named at once, not
+/// after the export's error (here the export does not exist either).
+#[test]
+fn extract_checks_its_frame_folder_first() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("no-such-frames");
+    let run = extract_with(
+        "cutie",
+        &tmp.path().join("no-such-export"),
+        &["--frames", missing.to_str().unwrap()],
+    );
+    assert_ne!(run.code, 0);
+    assert!(
+        run.stderr.contains("--frames folder") && run.stderr.contains("not a folder"),
+        "{}",
+        run.stderr
+    );
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let run = extract_with(
+        "cutie",
+        &tmp.path().join("no-such-export"),
+        &["--frames", empty.to_str().unwrap()],
+    );
+    assert!(run.stderr.contains("no frames"), "{}", run.stderr);
+    let seq = fixture().join("sequence");
+    let run = extract_with(
+        "cutie",
+        &tmp.path().join("no-such-export"),
+        &[
+            "--frames",
+            seq.to_str().unwrap(),
+            "--episode-starts",
+            "30,10",
+        ],
+    );
+    assert!(run.stderr.contains("ascending"), "{}", run.stderr);
 }
 
 #[test]
@@ -441,7 +553,7 @@ fn bench_extractor_reports_every_graph() {
         "extractor",
         "--config",
         "toy/catch.toml",
-        "--frames",
+        "--timed",
         "6",
         "--warmup",
         "6",
@@ -463,4 +575,40 @@ fn bench_extractor_reports_every_graph() {
         // Every graph but the prompt runs once per timed frame.
         assert!(line.contains("(6 calls"), "{graph}: {line}");
     }
+}
+
+/// `bench extractor --frames DIR` times the folder's frames (what is left after the warm-up).
+#[test]
+fn bench_extractor_reads_a_frame_folder() {
+    let seq = fixture().join("sequence");
+    let run = common::octorm(&[
+        "bench",
+        "extractor",
+        "--config",
+        "toy/catch.toml",
+        "--frames",
+        seq.to_str().unwrap(),
+        "--episode-starts",
+        "0,30",
+        "--warmup",
+        "35",
+        "--set",
+        "objects.extractor=cutie",
+        "--set",
+        &format!("objects.model_dir={}", fixture().join("cutie").display()),
+        "--set",
+        "objects.names=[\"red_disc\", \"blue_square\", \"green_diamond\"]",
+        "--set",
+        &format!(
+            "objects.annotations={}",
+            fixture().join("annotations").display()
+        ),
+    ]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    assert!(
+        run.stdout
+            .contains("5 timed frames after 35 warm-up frames"),
+        "{}",
+        run.stdout
+    );
 }

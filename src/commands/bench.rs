@@ -48,12 +48,15 @@ pub struct WorldModelBenchArgs {
 pub struct ExtractorBenchArgs {
     #[command(flatten)]
     pub config: ConfigArgs,
-    /// Timed frames (one episode's worth of steady state after the warm-up; at least 1).
+    /// Timed frames (one episode's worth of steady state after the warm-up; at least 1; with
+    /// `--frames DIR`, at most what the folder holds after the warm-up).
     #[arg(long, default_value_t = 60, value_parser = at_least_one())]
-    pub frames: usize,
+    pub timed: usize,
     /// Untimed frames first (working memory fills in 5 x 4 = 20 frames for Cutie).
     #[arg(long, default_value_t = 20)]
     pub warmup: usize,
+    #[command(flatten)]
+    pub folder: super::extract::FramesArgs,
     /// Seed for the environment and the random actions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -120,36 +123,42 @@ pub fn train_step(args: TrainStepBenchArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Collects `warmup + frames` random-policy frames first, so only `extract` is timed; the
-/// extractor runs them as one episode (reset once, as at an episode start).
+/// Collects `warmup + timed` frames first (random-policy frames, run as one episode: reset
+/// once, as at an episode start; or a `--frames` folder, reset at its episode starts), so only
+/// `extract` is timed.
 pub fn extractor(args: ExtractorBenchArgs) -> anyhow::Result<ExitCode> {
-    use crate::env;
-    use rand::SeedableRng;
     let loaded = crate::config::load(&args.config.config, &args.config.overrides)?;
     let cfg = &loaded.config;
+    let folder = args.folder.open()?;
     let mut extractor = crate::objects::build(&cfg.objects)
         .context("cannot build the object extractor")?
         .context("objects.extractor is \"none\": there is nothing to time")?;
-    let mut env = env::make(&cfg.env).context("cannot build the environment")?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-    let mut frames = vec![env.reset(Some(args.seed))?.frame];
-    while frames.len() < args.warmup + args.frames {
-        let action = env.action_space().random(&mut rng);
-        let step = env.step(&action)?;
-        frames.push(step.observation.frame);
-        if step.terminated || step.truncated {
-            frames.push(env.reset(None)?.frame);
-        }
+    let frames = match folder {
+        Some(folder) => folder_frames(folder, args.warmup + args.timed)?,
+        None => played_frames(&cfg.env, args.seed, args.warmup + args.timed)?,
+    };
+    if frames.len() <= args.warmup {
+        anyhow::bail!(
+            "the --frames folder holds {} frames, none left to time after --warmup {}",
+            frames.len(),
+            args.warmup
+        );
     }
+    let timed = frames.len() - args.warmup;
     println!("config: {}", loaded.source_name);
     println!("extractor: {}", extractor.describe());
-    extractor.reset();
-    for f in &frames[..args.warmup] {
+    for (f, starts) in &frames[..args.warmup] {
+        if *starts {
+            extractor.reset();
+        }
         extractor.extract(f)?;
     }
     extractor.take_timings();
-    let mut per_frame = Vec::with_capacity(args.frames);
-    for f in &frames[args.warmup..args.warmup + args.frames] {
+    let mut per_frame = Vec::with_capacity(timed);
+    for (f, starts) in &frames[args.warmup..] {
+        if *starts {
+            extractor.reset();
+        }
         let t = std::time::Instant::now();
         std::hint::black_box(extractor.extract(f)?);
         per_frame.push(t.elapsed().as_secs_f64() * 1e3);
@@ -160,8 +169,8 @@ pub fn extractor(args: ExtractorBenchArgs) -> anyhow::Result<ExitCode> {
     sorted.sort_by(f64::total_cmp);
     let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
     println!(
-        "{} timed frames after {} warm-up frames: {mean:.2} ms/frame mean, {median:.2} ms median",
-        args.frames, args.warmup
+        "{timed} timed frames after {} warm-up frames: {mean:.2} ms/frame mean, {median:.2} ms median",
+        args.warmup
     );
     for (graph, busy, calls) in extractor.take_timings() {
         println!(
@@ -171,4 +180,42 @@ pub fn extractor(args: ExtractorBenchArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `n` random-policy frames of `env`, the first marked as an episode start (the rest run on as
+/// one episode, as the bench always has: steady state, not resets, is what it times).
+fn played_frames(
+    env_cfg: &crate::config::EnvSection,
+    seed: u64,
+    n: usize,
+) -> anyhow::Result<Vec<(crate::env::Frame, bool)>> {
+    use rand::SeedableRng;
+    let mut env = crate::env::make(env_cfg).context("cannot build the environment")?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut frames = vec![(env.reset(Some(seed))?.frame, true)];
+    while frames.len() < n {
+        let action = env.action_space().random(&mut rng);
+        let step = env.step(&action)?;
+        frames.push((step.observation.frame, false));
+        if step.terminated || step.truncated {
+            frames.push((env.reset(None)?.frame, false));
+        }
+    }
+    Ok(frames)
+}
+
+/// The first `n` frames of a `--frames` folder, with its episode starts.
+fn folder_frames(
+    folder: crate::objects::extract::FrameFolder,
+    n: usize,
+) -> anyhow::Result<Vec<(crate::env::Frame, bool)>> {
+    let mut source = crate::objects::extract::FrameSource::folder(folder);
+    let mut frames = Vec::new();
+    while frames.len() < n {
+        match source.next_frame()? {
+            Some(f) => frames.push(f),
+            None => break,
+        }
+    }
+    Ok(frames)
 }

@@ -22,8 +22,109 @@ pub enum RunError {
         #[source]
         source: AnnotationError,
     },
-    #[error("{}: no frames (expected 00000.png, 00001.png, ...)", dir.display())]
+    #[error(
+        "{}: no frames (expected 00000.png, 00001.png, ..., or subfolders holding them, one an episode)",
+        dir.display()
+    )]
     NoFrames { dir: PathBuf },
+    #[error("{}: not a folder", dir.display())]
+    NotAFolder { dir: PathBuf },
+    #[error("cannot list {}", dir.display())]
+    List {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("episode starts {starts:?} for {frames} frames in {}: {why}", dir.display())]
+    EpisodeStarts {
+        dir: PathBuf,
+        starts: Vec<usize>,
+        frames: usize,
+        why: &'static str,
+    },
+}
+
+/// The frames of a folder and where its episodes start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameFolder {
+    pub files: Vec<PathBuf>,
+    /// Indices into `files` of each episode's first frame, ascending, from 0.
+    pub starts: Vec<usize>,
+}
+
+impl FrameFolder {
+    /// `DIR/00000.png, 00001.png, ...` with episodes starting at `starts` (frame indices; 0 is
+    /// implied), or, when DIR holds no `00000.png`, its subfolders in name order, each one
+    /// episode of `00000.png, ...` (then `starts` must be `None`: the folders say it).
+    pub fn open(dir: &Path, starts: Option<&[usize]>) -> Result<Self, RunError> {
+        if !dir.is_dir() {
+            return Err(RunError::NotAFolder {
+                dir: dir.to_path_buf(),
+            });
+        }
+        let files = frame_files(dir)?;
+        if !files.is_empty() {
+            let starts = episode_starts(dir, starts.unwrap_or(&[]), files.len())?;
+            return Ok(Self { files, starts });
+        }
+        let list = |source| RunError::List {
+            dir: dir.to_path_buf(),
+            source,
+        };
+        let mut subs = Vec::new();
+        for entry in std::fs::read_dir(dir).map_err(list)? {
+            let path = entry.map_err(list)?.path();
+            if path.is_dir() {
+                subs.push(path);
+            }
+        }
+        subs.sort();
+        if subs.is_empty() {
+            return Err(RunError::NoFrames {
+                dir: dir.to_path_buf(),
+            });
+        }
+        if let Some(s) = starts {
+            return Err(RunError::EpisodeStarts {
+                dir: dir.to_path_buf(),
+                starts: s.to_vec(),
+                frames: 0,
+                why: "the folder holds one subfolder per episode, which mark the starts already",
+            });
+        }
+        let mut out = Self {
+            files: Vec::new(),
+            starts: Vec::new(),
+        };
+        for sub in subs {
+            let files = frame_files(&sub)?;
+            if files.is_empty() {
+                return Err(RunError::NoFrames { dir: sub });
+            }
+            out.starts.push(out.files.len());
+            out.files.extend(files);
+        }
+        Ok(out)
+    }
+}
+
+/// `starts` with 0 added, checked: ascending, no repeats, each below `frames`.
+fn episode_starts(dir: &Path, starts: &[usize], frames: usize) -> Result<Vec<usize>, RunError> {
+    let bad = |why| RunError::EpisodeStarts {
+        dir: dir.to_path_buf(),
+        starts: starts.to_vec(),
+        frames,
+        why,
+    };
+    if starts.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(bad("they must be ascending, without repeats"));
+    }
+    if starts.last().is_some_and(|&s| s >= frames) {
+        return Err(bad("each must be the index of a frame"));
+    }
+    let mut out = vec![0];
+    out.extend(starts.iter().copied().filter(|&s| s > 0));
+    Ok(out)
 }
 
 /// Where the frames come from: the environment under a random policy, or a folder.
@@ -37,7 +138,7 @@ pub enum FrameSource {
         first: Option<Frame>,
     },
     Folder {
-        files: Vec<PathBuf>,
+        folder: FrameFolder,
         next: usize,
     },
 }
@@ -55,9 +156,9 @@ impl FrameSource {
         })
     }
 
-    /// The frames `files`, as one episode.
-    pub fn folder(files: Vec<PathBuf>) -> Self {
-        Self::Folder { files, next: 0 }
+    /// The frames of `folder`, its episodes starting where it says.
+    pub fn folder(folder: FrameFolder) -> Self {
+        Self::Folder { folder, next: 0 }
     }
 
     /// The environment played, if any.
@@ -92,23 +193,24 @@ impl FrameSource {
                 }
                 Ok(Some((step.observation.frame, false)))
             }
-            Self::Folder { files, next } => {
-                let Some(path) = files.get(*next) else {
+            Self::Folder { folder, next } => {
+                let Some(path) = folder.files.get(*next) else {
                     return Ok(None);
                 };
                 let frame = annotation::load_frame(path).map_err(|source| RunError::ReadFrame {
                     path: path.clone(),
                     source,
                 })?;
+                let starts = folder.starts.binary_search(next).is_ok();
                 *next += 1;
-                Ok(Some((frame, *next == 1)))
+                Ok(Some((frame, starts)))
             }
         }
     }
 }
 
-/// `DIR/00000.png, 00001.png, ...`, consecutive from 0.
-pub fn frame_files(dir: &Path) -> Result<Vec<PathBuf>, RunError> {
+/// `DIR/00000.png, 00001.png, ...`, consecutive from 0 (empty when there is no `00000.png`).
+fn frame_files(dir: &Path) -> Result<Vec<PathBuf>, RunError> {
     let mut files = Vec::new();
     loop {
         let p = dir.join(format!("{}.png", annotation::stem(files.len())));
@@ -116,11 +218,6 @@ pub fn frame_files(dir: &Path) -> Result<Vec<PathBuf>, RunError> {
             break;
         }
         files.push(p);
-    }
-    if files.is_empty() {
-        return Err(RunError::NoFrames {
-            dir: dir.to_path_buf(),
-        });
     }
     Ok(files)
 }
@@ -131,6 +228,8 @@ pub struct Visit<'a> {
     pub index: u64,
     /// Episode, from 0.
     pub episode: u64,
+    /// Whether the frame starts its episode (the extractor was reset before it).
+    pub starts: bool,
     pub frame: &'a Frame,
     pub objects: &'a ObjectFrame,
 }
@@ -170,6 +269,7 @@ pub fn extract_frames<E: From<RunError>>(
         visit(Visit {
             index: coverage.frames,
             episode: coverage.episodes - 1,
+            starts,
             frame: &frame,
             objects: &objects,
         })?;
@@ -179,4 +279,44 @@ pub fn extract_frames<E: From<RunError>>(
         }
     }
     Ok(coverage)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn touch(dir: &Path, n: usize) {
+        std::fs::create_dir_all(dir).unwrap();
+        for i in 0..n {
+            std::fs::write(dir.join(format!("{}.png", annotation::stem(i))), b"").unwrap();
+        }
+    }
+
+    #[test]
+    fn episode_starts_come_from_the_list_or_the_subfolders() {
+        let tmp = tempfile::tempdir().unwrap();
+        let flat = tmp.path().join("flat");
+        touch(&flat, 5);
+        let f = FrameFolder::open(&flat, None).unwrap();
+        assert_eq!((f.files.len(), f.starts.clone()), (5, vec![0]));
+        let f = FrameFolder::open(&flat, Some(&[0, 3])).unwrap();
+        assert_eq!(f.starts, [0, 3]);
+        assert_eq!(FrameFolder::open(&flat, Some(&[2])).unwrap().starts, [0, 2]);
+        for bad in [&[3, 2][..], &[2, 2], &[5]] {
+            let e = FrameFolder::open(&flat, Some(bad)).unwrap_err();
+            assert!(matches!(e, RunError::EpisodeStarts { .. }), "{e}");
+        }
+        let nested = tmp.path().join("nested");
+        touch(&nested.join("b"), 2);
+        touch(&nested.join("a"), 3);
+        let f = FrameFolder::open(&nested, None).unwrap();
+        assert_eq!(f.starts, [0, 3]);
+        assert!(f.files[0].starts_with(nested.join("a")));
+        assert!(FrameFolder::open(&nested, Some(&[1])).is_err());
+        std::fs::create_dir_all(nested.join("c")).unwrap();
+        let e = FrameFolder::open(&nested, None).unwrap_err().to_string();
+        assert!(e.contains("nested/c: no frames"), "{e}");
+        let e = FrameFolder::open(&tmp.path().join("missing"), None).unwrap_err();
+        assert!(e.to_string().contains("not a folder"), "{e}");
+    }
 }
