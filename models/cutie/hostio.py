@@ -145,8 +145,10 @@ def save_frames(binary, config, steps, folder, seed=0, extra=()):
     subprocess.run(cmd, check=True, env=octorm_env())
 
 
-def run_octorm(binary, config, frames, export, annotations, extractor, out_dir, threads=0):
-    """Runs `octorm extract --frames` with the export; returns (records, seconds)."""
+def run_octorm(binary, config, frames, export, annotations, extractor, out_dir, threads=0,
+               extra=()):
+    """Runs `octorm extract --frames` with the export (and `extra` arguments, e.g.
+    `--episode-starts 0,40`); returns (records, seconds)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     features = out_dir / f"{extractor}-features.jsonl"
@@ -157,6 +159,7 @@ def run_octorm(binary, config, frames, export, annotations, extractor, out_dir, 
            "--set", f"objects.onnx.threads={threads}"]
     if annotations:
         cmd += ["--set", f"objects.annotations={Path(annotations).resolve()}"]
+    cmd += list(extra)
     print("+", " ".join(cmd), flush=True)
     t0 = time.time()
     subprocess.run(cmd, check=True, env=octorm_env())
