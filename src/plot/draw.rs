@@ -12,7 +12,7 @@ use std::path::Path;
 /// DejaVu Sans (Debian's fonts-dejavu-core; licence in `assets/fonts/`), registered with
 /// plotters' ab_glyph renderer: the binary draws the same text everywhere, with no font lookup.
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
-const FAMILY: &str = "sans-serif";
+pub(crate) const FAMILY: &str = "sans-serif";
 
 /// `returns.png`, in pixels.
 pub const RETURNS_SIZE: (u32, u32) = (1000, 600);
@@ -38,12 +38,13 @@ const COLORS: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
 ];
 
-fn color(i: usize) -> RGBColor {
+/// The `i`th colour of the sheets' palette (it repeats after ten).
+pub(crate) fn color(i: usize) -> RGBColor {
     COLORS[i % COLORS.len()]
 }
 
-type DrawResult = Result<(), Box<dyn Error>>;
-type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+pub(crate) type DrawResult = Result<(), Box<dyn Error>>;
+pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 type Chart<'a, 'b> =
     ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
@@ -56,7 +57,7 @@ fn register_font() {
 }
 
 /// Draws into a white `size` bitmap and writes it to `path` as PNG.
-fn render(
+pub(crate) fn render(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&Area<'_>) -> DrawResult,
@@ -420,7 +421,7 @@ fn step_label(v: f64) -> String {
 }
 
 /// A value with three significant digits, exponent form only when tiny or huge.
-fn value_label(v: f64) -> String {
+pub(crate) fn value_label(v: f64) -> String {
     let a = v.abs();
     if a < 1e-12 {
         "0".into()
