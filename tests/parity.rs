@@ -63,6 +63,30 @@ impl Golden {
             .unwrap_or_else(|| panic!("the manifest has no shapes.{key}")) as usize
     }
 
+    /// Held keys (multi-binary actions), 0 for discrete actions.
+    fn keys(&self) -> usize {
+        self.manifest["shapes"]["keys"].as_u64().unwrap_or(0) as usize
+    }
+
+    /// Values per step of `batch/actions` and `imagine/actions`: 1, or one per key.
+    fn action_width(&self) -> usize {
+        self.keys().max(1)
+    }
+
+    /// Actions as octorm stores them: indices, or key states as bitmasks (bit `i` = key `i`).
+    fn codes(&self, values: &[f32]) -> Vec<i64> {
+        values
+            .chunks_exact(self.action_width())
+            .map(|step| {
+                if self.keys() == 0 {
+                    step[0] as i64
+                } else {
+                    step.iter().enumerate().map(|(i, &b)| (b as i64) << i).sum()
+                }
+            })
+            .collect()
+    }
+
     fn setting(&self, key: &str) -> f32 {
         self.manifest["agent_settings"][key]
             .as_f64()
@@ -96,9 +120,12 @@ impl Golden {
     }
 
     fn modules(&self) -> ModuleSelection {
-        match self.agent.as_str() {
-            "vector" => ModuleSelection::Objects,
-            "visual" => ModuleSelection::Visual,
+        match self.manifest["agent"]
+            .as_str()
+            .expect("the manifest names its agent")
+        {
+            "agents/vector" => ModuleSelection::Objects,
+            "agents/visual" => ModuleSelection::Visual,
             _ => ModuleSelection::Both,
         }
     }
@@ -116,8 +143,13 @@ impl Golden {
             },
             num_objects: s("objects").max(1),
             obj_dim: s("object_dim"),
-            num_actions: s("actions"),
-            multi_binary: false,
+            num_actions: if self.keys() > 0 {
+                self.keys()
+            } else {
+                s("actions")
+            },
+            multi_binary: self.keys() > 0,
+            key_encoding: octorm::model::KeyEncoding::Pairs,
             object_hidden: s("object_hidden"),
             object_embed: s("object_embed"),
             object_categoricals: s("object_latent"),
@@ -139,10 +171,11 @@ impl Golden {
     }
 
     fn agent_config(&self, wm: &WorldModelConfig) -> AgentConfig {
-        let mut a = AgentConfig::paper(
-            wm.feature_dim(),
-            PolicyKind::Categorical(self.shape("actions")),
-        );
+        let policy = match self.keys() {
+            0 => PolicyKind::Categorical(self.shape("actions")),
+            keys => PolicyKind::KeyPairs(keys),
+        };
+        let mut a = AgentConfig::paper(wm.feature_dim(), policy);
         assert_eq!(a.feature_dim, self.shape("feature_dim"));
         a.hidden = self.shape("policy_hidden");
         a.layers = self.shape("policy_layers");
@@ -173,7 +206,10 @@ impl Golden {
                     .has("batch/frames")
                     .then(|| self.float("batch/frames", device)),
             },
-            actions: self.int("batch/actions", device),
+            actions: {
+                let (shape, v) = self.get("batch/actions");
+                Tensor::from_data(TensorData::new(self.codes(v), [shape[0], shape[1]]), device)
+            },
             rewards: self.float("batch/rewards", device),
             terminations: self.float("batch/terminations", device),
         }
@@ -532,10 +568,7 @@ fn check_imagination(g: &Golden, r: &mut Report) {
             )
         }),
     };
-    let actions: Vec<i64> = gather("batch/actions", 1)
-        .iter()
-        .map(|&a| a as i64)
-        .collect();
+    let actions = g.codes(&gather("batch/actions", g.action_width()));
     let actions = Tensor::<2, Int>::from_data(TensorData::new(actions, [n, c]), &device);
 
     // The reference draws: the context's posteriors, the priors of every context step (octorm
@@ -616,7 +649,9 @@ fn golden_trajectories(g: &Golden, cfg: &WorldModelConfig, device: &Device) -> T
         .collect();
     Trajectories {
         features: Tensor::from_data(TensorData::new(features, [n, l1, f]), device),
-        actions: g.int::<3>("imagine/actions", device).reshape([n, l1 - 1]),
+        actions: g
+            .int::<3>("imagine/actions", device)
+            .reshape([n, (l1 - 1) * g.action_width()]),
         rewards: g.float("imagine/rewards", device),
         continues: Tensor::from_data(TensorData::new(continues, [n, l1 - 1]), device),
         behaviour_log_probs: Some(g.float("imagine/log_probs", device)),
@@ -742,7 +777,7 @@ fn check_acting(g: &Golden, r: &mut Report) {
         }),
     };
     assert!(n < t, "the acting context fits the batch's first sequence");
-    let actions = g.values("batch/actions");
+    let actions = g.codes(g.values("batch/actions"));
     let mut history = ActingHistory::new(n, ActingContext::Reencode);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     for (i, &a) in actions.iter().enumerate().take(n) {
@@ -779,6 +814,11 @@ fn check(agent: &str) {
 #[test]
 fn objects_only_matches_the_reference_vector_agent() {
     check("vector");
+}
+
+#[test]
+fn held_keys_match_the_reference_vector_agent_with_multi_binary_actions() {
+    check("vector_keys");
 }
 
 #[test]

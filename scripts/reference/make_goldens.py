@@ -76,6 +76,13 @@ def parse_args():
     p.add_argument("--objects", type=int, default=2)
     p.add_argument("--object-dim", type=int, default=6, help="features per object")
     p.add_argument("--actions", type=int, default=3)
+    p.add_argument(
+        "--keys",
+        type=int,
+        default=0,
+        help="held keys instead of --actions (Hollow Knight's multi-binary actions, the "
+        "reference's [2] * keys action dimensions); the files are named <agent>_keys",
+    )
     p.add_argument("--object-latent", type=int, default=4, help="K x K object latent (ref. 16)")
     p.add_argument("--object-hidden", type=int, default=16, help="object MLPs' width (ref. 1024)")
     p.add_argument("--object-embed", type=int, default=16, help="object embedding (ref. 256)")
@@ -229,6 +236,11 @@ def fp32(torch, module):
     module.scaler = torch.amp.GradScaler("cpu", enabled=False)
 
 
+def action_dims_of(args):
+    """The reference's action dimensions: one with --actions choices, or two per key."""
+    return [2] * args.keys if args.keys else [args.actions]
+
+
 def build(torch, args, agent_name):
     """The reference's world model and actor-critic at the small shapes of `args`, from its own
     classes. Where its constructors hard-code a width (2048-wide Cutie features, 16 x 16 and
@@ -238,7 +250,7 @@ def build(torch, args, agent_name):
     nn = torch.nn
     wm_mod = importlib.import_module(f"agents.{agent_name}.world_model")
     policy_mod = importlib.import_module(f"agents.{agent_name}.policy")
-    action_dims = [args.actions]
+    action_dims = action_dims_of(args)
     a = sum(action_dims)
     d = args.d_model
     k, w, v = args.objects, args.object_latent, args.visual_latent
@@ -338,7 +350,10 @@ def make_batch(torch, args, agent_name, rng):
     batch = {
         "objects": rng.standard_normal((b, t, k, args.object_dim)).astype(np.float32),
         "frames": rng.random((b, t, 3, IMAGE, IMAGE)).astype(np.float32),
-        "actions": rng.integers(0, args.actions, size=(b, t)).astype(np.float32),
+        # [B, T] action indices, or [B, T, keys] 0/1 key states.
+        "actions": (
+            rng.integers(0, 2, size=(b, t, args.keys)) if args.keys else rng.integers(0, args.actions, size=(b, t))
+        ).astype(np.float32),
         "rewards": np.zeros((b, t), np.float32),
         "terminations": np.zeros((b, t), np.float32),
     }
@@ -352,8 +367,14 @@ def make_batch(torch, args, agent_name, rng):
     return batch
 
 
+def as_action_dims(actions):
+    """[B, T] indices -> [B, T, 1]; [B, T, keys] key states stay."""
+    actions = actions.long()
+    return actions if actions.dim() == 3 else actions.unsqueeze(-1)
+
+
 def call_update(wm, agent_name, tb, logger):
-    action = tb["actions"].long().unsqueeze(-1)  # [B, T, 1]: one action dimension
+    action = as_action_dims(tb["actions"])
     if agent_name == "vector":
         wm.update(tb["objects"], action, tb["rewards"], tb["terminations"], logger=logger)
     elif agent_name == "visual":
@@ -479,7 +500,7 @@ def record_imagination(torch, wm, ac, agent_name, tb, args, rec, draws):
 
     wm.eval()
     ac.eval()
-    action = gather(tb["actions"]).long().unsqueeze(-1)
+    action = as_action_dims(gather(tb["actions"]))
     n = len(windows)
     draws.start("imagine")
     with torch.no_grad():
@@ -560,7 +581,7 @@ def record_acting(torch, agent_mod_name, wm, ac, agent_name, tb, args, rec, draw
     agent = agent_mod.Agent.__new__(agent_mod.Agent)
     torch.nn.Module.__init__(agent)
     agent.world_model, agent.actor_critic = wm, ac
-    agent.action_dims = [args.actions]
+    agent.action_dims = action_dims_of(args)
     n = args.env_context
     logits = []
     undo = rec.wrap(ac, "policy", "act/policy_logits", pick=lambda o: logits.append(o) or o)
@@ -572,7 +593,10 @@ def record_acting(torch, agent_mod_name, wm, ac, agent_name, tb, args, rec, draw
         key = "objects" if agent_name == "vector" else "frames"
         context_state = [tb[key][0, i] for i in range(n + 1)]
     # An episode's first action is NOOP (0), as its train.py takes it.
-    context_action = [np.array([int(tb["actions"][0, i]) if i > 0 else 0]) for i in range(n)]
+    dims = len(action_dims_of(args))
+    context_action = [
+        tb["actions"][0, i].reshape(dims).numpy().astype(np.int64) * (1 if i > 0 else 0) for i in range(n)
+    ]
     if agent_name == "vector_visual":
         pairs = list(zip(context_state, context_obs))
         action = agent.sample_policy(pairs, context_action, greedy=False)
@@ -651,7 +675,8 @@ def main():
         record_actor_critic(torch, ac, policy_mod, imagined, rec)
         record_acting(torch, None, wm, acting_ac, agent_name, tb, args, rec, draws)
         tensors = {**rec.values, **draws.recorded}
-        path = args.out / f"{agent_name}.safetensors"
+        stem = f"{agent_name}_keys" if args.keys else agent_name
+        path = args.out / f"{stem}.safetensors"
         save_file(tensors, str(path), metadata={"reference_commit": commit})
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         manifest = {
@@ -669,6 +694,7 @@ def main():
                 "object_dim": args.object_dim,
                 "image": IMAGE,
                 "actions": args.actions,
+                "keys": args.keys,
                 "object_latent": args.object_latent,
                 "object_hidden": args.object_hidden,
                 "object_embed": args.object_embed,
@@ -688,7 +714,7 @@ def main():
             "agent_settings": {"gamma": args.gamma, "lambda": args.lambd, "entropy_coef": args.entropy_coef},
             "tensors": {name: list(value.shape) for name, value in sorted(tensors.items())},
         }
-        (args.out / f"{agent_name}.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        (args.out / f"{stem}.json").write_text(json.dumps(manifest, indent=1) + "\n")
         size = path.stat().st_size
         print(f"{agent_name}: {len(tensors)} tensors, {size / 1e6:.2f} MB -> {path}")
 

@@ -31,12 +31,14 @@ pub fn imagine(
         let sampled = policy.sample(logits.clone());
         let a = match policy {
             PolicyKind::Categorical(_) => sampled.clone().reshape([n]),
-            PolicyKind::MultiBinary(_) => WorldModel::key_bitmask(sampled.clone()),
+            PolicyKind::MultiBinary(_) | PolicyKind::KeyPairs(_) => {
+                WorldModel::key_bitmask(sampled.clone())
+            }
         };
         let step = wm.imagine_step(&mut state, a);
         let width = match policy {
             PolicyKind::Categorical(_) => 1,
-            PolicyKind::MultiBinary(keys) => keys,
+            PolicyKind::MultiBinary(keys) | PolicyKind::KeyPairs(keys) => keys,
         };
         let sampled = sampled.reshape([n, width]);
         log_probs.push(policy.log_prob(logits, sampled.clone(), n).reshape([n, 1]));

@@ -1,6 +1,8 @@
 //! Action distributions over actor logits: a categorical over a discrete action set (Atari),
-//! or independent Bernoulli keys (Hollow Knight's W A S D J K L I), whose entropy is the sum of
-//! the keys' entropies.
+//! or independent keys (Hollow Knight's W A S D J K L I), whose entropy is the sum of the keys'
+//! entropies: each key a categorical over (up, down) from two logits, as the reference's
+//! `[2] * keys` action dimensions are ([`PolicyKind::KeyPairs`]), or a Bernoulli from one logit
+//! ([`PolicyKind::MultiBinary`]).
 
 use crate::model::kernels::activation::{log_softmax, softmax};
 use burn::tensor::activation::log_sigmoid;
@@ -13,8 +15,22 @@ use serde::{Deserialize, Serialize};
 pub enum PolicyKind {
     /// One of `n` actions.
     Categorical(usize),
-    /// `n` independent keys.
+    /// `n` independent keys, each a Bernoulli from one logit, `sigmoid(x)` down.
     MultiBinary(usize),
+    /// `n` independent keys, each a categorical over (up, down) from a pair of logits: logits
+    /// `2i` and `2i + 1` are key `i`'s.
+    KeyPairs(usize),
+}
+
+/// How the actor reads held keys (`agent.key_policy`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KeyPolicy {
+    /// Two logits per key, a softmax over (up, down): the reference's.
+    #[default]
+    Pairs,
+    /// One logit per key, a sigmoid (octorm's first policy).
+    Independent,
 }
 
 impl PolicyKind {
@@ -22,7 +38,22 @@ impl PolicyKind {
     pub fn num_logits(&self) -> usize {
         match *self {
             PolicyKind::Categorical(n) | PolicyKind::MultiBinary(n) => n,
+            PolicyKind::KeyPairs(keys) => 2 * keys,
         }
+    }
+
+    /// Keys of a multi-binary policy (0 for the categorical).
+    pub fn keys(&self) -> usize {
+        match *self {
+            PolicyKind::Categorical(_) => 0,
+            PolicyKind::MultiBinary(keys) | PolicyKind::KeyPairs(keys) => keys,
+        }
+    }
+
+    /// Log-probabilities of each key's (up, down) pair: `[n, keys, 2]`.
+    fn pair_log_probs(logits: Tensor<2>, keys: usize) -> Tensor<3> {
+        let [n, _] = logits.dims();
+        log_softmax(logits.reshape([n, keys, 2]))
     }
 
     /// Log-probability of `actions` under `logits`.
@@ -43,6 +74,10 @@ impl PolicyKind {
                     + (a.neg() + 1.0) * log_sigmoid(logits.neg());
                 lp.sum_dim(1).reshape([n])
             }
+            PolicyKind::KeyPairs(keys) => Self::pair_log_probs(logits, keys)
+                .gather(2, actions.reshape([n, keys, 1]))
+                .sum_dim(1)
+                .reshape([n]),
         }
     }
 
@@ -66,11 +101,19 @@ impl PolicyKind {
                     .neg()
                     .reshape([n])
             }
+            PolicyKind::KeyPairs(keys) => {
+                let lp = Self::pair_log_probs(logits, keys);
+                (lp.clone().exp() * lp)
+                    .reshape([n, 2 * keys])
+                    .sum_dim(1)
+                    .neg()
+                    .reshape([n])
+            }
         }
     }
 
     /// Samples actions on the device: Gumbel-max for the categorical, a uniform threshold per
-    /// key for the Bernoulli keys.
+    /// key for the keys (down where the uniform falls above the key's up probability).
     ///
     /// # Shapes
     /// - `logits`: `[n, num_logits]`
@@ -92,6 +135,13 @@ impl PolicyKind {
                 let p = burn::tensor::activation::sigmoid(logits);
                 u.lower(p).int()
             }
+            PolicyKind::KeyPairs(keys) => {
+                let up = Self::pair_log_probs(logits, keys)
+                    .slice([0..n, 0..keys, 0..1])
+                    .exp()
+                    .reshape([n, keys]);
+                u.slice([0..n, 0..keys]).greater(up).int()
+            }
         }
     }
 
@@ -101,7 +151,7 @@ impl PolicyKind {
         let [n, k] = logits.dims();
         let dims = match *self {
             PolicyKind::Categorical(_) => 1,
-            PolicyKind::MultiBinary(keys) => keys,
+            PolicyKind::MultiBinary(keys) | PolicyKind::KeyPairs(keys) => keys,
         };
         let uniforms = crate::model::draws::take(n * dims, "an action sample")?;
         let device = logits.device();
@@ -111,6 +161,9 @@ impl PolicyKind {
                 let p = burn::tensor::activation::sigmoid(logits);
                 Tensor::stack::<3>(vec![p.clone().neg().add_scalar(1.0), p], 2).reshape([n * k, 2])
             }
+            PolicyKind::KeyPairs(keys) => Self::pair_log_probs(logits, keys)
+                .exp()
+                .reshape([n * keys, 2]),
             PolicyKind::Categorical(_) => burn::tensor::activation::softmax(logits, 1),
         };
         let classes = probs.dims()[1];
@@ -125,7 +178,7 @@ impl PolicyKind {
             .collect();
         let shape = match *self {
             PolicyKind::Categorical(_) => [n, 1],
-            PolicyKind::MultiBinary(keys) => [n, keys],
+            PolicyKind::MultiBinary(keys) | PolicyKind::KeyPairs(keys) => [n, keys],
         };
         Some(Tensor::from_data(
             burn::tensor::TensorData::new(picked, shape),
@@ -165,14 +218,35 @@ impl PolicyKind {
                 }
                 mask
             }
+            PolicyKind::KeyPairs(_) => {
+                let mut mask = 0u64;
+                for (i, pair) in logits.chunks_exact(2).enumerate() {
+                    let (up, down) = (f64::from(pair[0]), f64::from(pair[1]));
+                    // The mode as torch's argmax takes it: up on a tie.
+                    let on = if greedy {
+                        down > up
+                    } else {
+                        rng.random::<f64>() < 1.0 / (1.0 + (up - down).exp())
+                    };
+                    mask |= u64::from(on) << i;
+                }
+                mask
+            }
         }
     }
 
-    /// Action probabilities (Categorical) or key probabilities (MultiBinary).
+    /// Action probabilities (Categorical) or each key's probability of being down.
     pub fn probs(&self, logits: Tensor<2>) -> Tensor<2> {
         match *self {
             PolicyKind::Categorical(_) => softmax(logits),
             PolicyKind::MultiBinary(_) => burn::tensor::activation::sigmoid(logits),
+            PolicyKind::KeyPairs(keys) => {
+                let [n, _] = logits.dims();
+                Self::pair_log_probs(logits, keys)
+                    .slice([0..n, 0..keys, 1..2])
+                    .exp()
+                    .reshape([n, keys])
+            }
         }
     }
 }
@@ -212,6 +286,51 @@ mod tests {
         );
         let h = |p: f32| -(p * p.ln() + (1.0 - p) * (1.0 - p).ln());
         close(pk.entropy(logits), &[h(0.5) + h(0.75)]);
+    }
+
+    #[test]
+    fn key_pairs_log_prob_entropy_and_sampling_by_hand() {
+        let device = Device::flex();
+        // Two keys: (0, 0) gives down with 0.5; (0, ln 3) gives down with 0.75.
+        let row = [0.0f32, 0.0, 0.0, 3f32.ln()];
+        let logits = Tensor::<2>::from_data(TensorData::new(row.to_vec(), [1, 4]), &device);
+        let pk = PolicyKind::KeyPairs(2);
+        assert_eq!(pk.num_logits(), 4);
+        let on_off = Tensor::<2, Int>::from_data(TensorData::new(vec![1i64, 0], [1, 2]), &device);
+        close(
+            pk.log_prob(logits.clone(), on_off, 1),
+            &[(0.5f32 * 0.25).ln()],
+        );
+        let h = |p: f32| -(p * p.ln() + (1.0 - p) * (1.0 - p).ln());
+        close(pk.entropy(logits.clone()), &[h(0.5) + h(0.75)]);
+        let p: Vec<f32> = pk.probs(logits).into_data().try_to_vec().unwrap();
+        assert!(
+            (p[0] - 0.5).abs() < 1e-6 && (p[1] - 0.75).abs() < 1e-6,
+            "{p:?}"
+        );
+        // The same as one logit per key at the pairs' differences.
+        let one = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 3f32.ln()], [1, 2]), &device);
+        let on_off = Tensor::<2, Int>::from_data(TensorData::new(vec![1i64, 0], [1, 2]), &device);
+        close(
+            PolicyKind::MultiBinary(2).log_prob(one, on_off, 1),
+            &[(0.5f32 * 0.25).ln()],
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let down = (0..4000)
+            .filter(|_| pk.sample_host(&row, false, &mut rng) & 0b10 != 0)
+            .count();
+        assert!((down as f64 / 4000.0 - 0.75).abs() < 0.03, "{down}");
+        // The mode: key 1 down; key 0 ties and stays up, as torch's argmax picks the first.
+        assert_eq!(pk.sample_host(&row, true, &mut rng), 0b10);
+        let many = Tensor::<2>::from_data(TensorData::new(row.repeat(4000), [4000, 4]), &device);
+        let keys: Vec<i64> = pk
+            .sample(many)
+            .into_data()
+            .convert::<i64>()
+            .try_to_vec()
+            .unwrap();
+        let key1 = keys.iter().skip(1).step_by(2).filter(|&&k| k == 1).count();
+        assert!((key1 as f64 / 4000.0 - 0.75).abs() < 0.03, "{key1}");
     }
 
     #[test]

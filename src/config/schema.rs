@@ -271,8 +271,12 @@ pub enum OnnxProvider {
     Cuda,
 }
 
+/// How the actor reads held keys (`"pairs"`, the reference's, or `"independent"`).
+pub use crate::agent::policy::KeyPolicy;
 /// The sequence model and step heads (`"storm"`, `"spatial_temporal"`); the model's own type.
 pub use crate::model::Backbone;
+/// How held keys enter the world model (`"pairs"`, the reference's, or `"bits"`).
+pub use crate::model::KeyEncoding;
 /// Which input modules the world model uses (`"both"`, `"objects"`, `"visual"`); the model's
 /// own type, so the setting means exactly what the model does with it.
 pub use crate::model::ModuleSelection as Modules;
@@ -295,6 +299,9 @@ pub struct WorldModelSection {
     /// spatial and temporal blocks and query-token heads). Unset: the reference's for
     /// `modules`, STORM for `"visual"`, else spatial-temporal.
     pub backbone: Option<Backbone>,
+    /// Held keys (Hollow Knight) in the tokens: `"pairs"` (a one-hot pair per key, the
+    /// reference's) or `"bits"` (one 0/1 input per key).
+    pub key_encoding: KeyEncoding,
     pub object_categoricals: usize,
     pub object_classes: usize,
     /// Width of the object encoder/decoder MLPs (encoder obj_dim -> hidden -> hidden -> embed,
@@ -343,6 +350,7 @@ impl Default for WorldModelSection {
         Self {
             modules: m.modules,
             backbone: None,
+            key_encoding: m.key_encoding,
             object_categoricals: m.object_categoricals,
             object_classes: m.object_classes,
             object_hidden: m.object_hidden,
@@ -406,6 +414,9 @@ pub struct AgentSection {
     pub return_percentile: ReturnPercentile,
     /// The critic's output layer: `"random"` (the reference) or `"zeros"` (DreamerV3).
     pub critic_init: CriticInit,
+    /// Held keys (Hollow Knight) in the actor: `"pairs"` (two logits per key, a softmax over up
+    /// and down: the reference's) or `"independent"` (one logit per key, a sigmoid).
+    pub key_policy: KeyPolicy,
 }
 
 impl Default for AgentSection {
@@ -431,6 +442,7 @@ impl Default for AgentSection {
             return_norm_start: a.return_norm_start,
             return_percentile: a.return_percentile,
             critic_init: a.critic_init,
+            key_policy: KeyPolicy::default(),
         }
     }
 }

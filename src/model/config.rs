@@ -67,6 +67,23 @@ impl Backbone {
     }
 }
 
+/// How a multi-binary action (held keys) enters the world model's tokens
+/// (`world_model.key_encoding`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KeyEncoding {
+    /// A one-hot pair per key, `[up, down]`, `2 x keys` inputs: the reference's
+    /// `one_hot(action, 2)` over its `[2] * keys` action dimensions.
+    #[default]
+    Pairs,
+    /// One 0/1 input per key (octorm's first encoding).
+    Bits,
+}
+
+fn legacy_key_encoding() -> KeyEncoding {
+    KeyEncoding::Bits
+}
+
 /// Weights of the terms of the world-model loss.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -115,9 +132,13 @@ pub struct WorldModelConfig {
     /// Size of the discrete action set, or the number of keys when `multi_binary`; actions
     /// are one-hot (or multi-hot) encoded inside the model.
     pub num_actions: usize,
-    /// Actions are bitmasks of `num_actions` held keys (Hollow Knight), fed to every token as
-    /// a multi-hot vector, as the OC-STORM reference does; otherwise action indices, one-hot.
+    /// Actions are bitmasks of `num_actions` held keys (Hollow Knight); otherwise action
+    /// indices, one-hot.
     pub multi_binary: bool,
+    /// How held keys enter the tokens (`multi_binary` only). A configuration saved before there
+    /// was a choice reads as [`KeyEncoding::Bits`], what every such checkpoint holds.
+    #[serde(default = "legacy_key_encoding")]
+    pub key_encoding: KeyEncoding,
 
     /// Hidden width of the object encoder and decoder MLPs.
     #[serde(alias = "obj_hidden")]
@@ -197,6 +218,7 @@ impl Default for WorldModelConfig {
             obj_dim: 2048,
             num_actions: 18,
             multi_binary: false,
+            key_encoding: KeyEncoding::default(),
             object_hidden: 1024,
             object_embed: 256,
             object_categoricals: 16,
@@ -337,6 +359,15 @@ impl WorldModelConfig {
         Ok(())
     }
 
+    /// Width of an action's input vector: the action set's size (one-hot), or per key one
+    /// input ([`KeyEncoding::Bits`]) or two ([`KeyEncoding::Pairs`]).
+    pub fn action_inputs(&self) -> usize {
+        match (self.multi_binary, self.key_encoding) {
+            (true, KeyEncoding::Pairs) => 2 * self.num_actions,
+            _ => self.num_actions,
+        }
+    }
+
     /// The object VAE's configuration.
     pub fn object_vae(&self) -> ObjectVaeConfig {
         ObjectVaeConfig {
@@ -375,7 +406,7 @@ impl WorldModelConfig {
     /// The object token stem (latent sample plus one-hot action -> D).
     pub fn object_stem(&self) -> TokenStemConfig {
         TokenStemConfig {
-            d_input: self.obj_latent_dim() + self.num_actions,
+            d_input: self.obj_latent_dim() + self.action_inputs(),
             d_model: self.d_model,
             activation: self.stem_activation(),
         }
@@ -384,7 +415,7 @@ impl WorldModelConfig {
     /// The visual token stem (latent sample plus one-hot action -> D).
     pub fn visual_stem(&self) -> TokenStemConfig {
         TokenStemConfig {
-            d_input: self.vis_latent_dim() + self.num_actions,
+            d_input: self.vis_latent_dim() + self.action_inputs(),
             d_model: self.d_model,
             activation: self.stem_activation(),
         }

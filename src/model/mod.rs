@@ -55,7 +55,7 @@ pub mod transformer;
 pub mod visual_vae;
 pub mod world_model;
 
-pub use config::{Backbone, LossWeights, ModuleSelection, WorldModelConfig};
+pub use config::{Backbone, KeyEncoding, LossWeights, ModuleSelection, WorldModelConfig};
 pub use error::ModelError;
 pub use optim::{
     RewardProbe, WorldModelOptimizer, WorldModelStats, clip_grad_norm, global_grad_norm,

@@ -6,7 +6,7 @@ use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use super::config::{Backbone, WorldModelConfig};
+use super::config::{Backbone, KeyEncoding, WorldModelConfig};
 use super::error::ModelError;
 use super::heads::{MlpDecoder, ObjectPriorHead, QueryHead, VisualPriorHead};
 use super::latent::{object_kl_loss, straight_through_sample, visual_kl_loss};
@@ -423,21 +423,28 @@ impl WorldModel {
         }
     }
 
-    /// The model's input vector of each action: one-hot of an action index, or multi-hot of
-    /// a key bitmask (`multi_binary`: bit `i` is key `i`).
+    /// The model's input vector of each action: one-hot of an action index, or of a key
+    /// bitmask (`multi_binary`: bit `i` is key `i`) per key a one-hot pair `[up, down]`
+    /// ([`KeyEncoding::Pairs`], the reference's) or one 0/1 value ([`KeyEncoding::Bits`]).
     ///
     /// # Shapes
     /// - `actions`: `[batch, time]`
-    /// - output: `[batch, time, num_actions]`
+    /// - output: `[batch, time, config.action_inputs()]`
     pub fn action_vectors(&self, actions: Tensor<2, Int>) -> Tensor<3> {
         let [b, t] = actions.dims();
         let a = self.config.num_actions;
         if self.config.multi_binary {
             let powers = key_powers(a, &actions.device());
-            (actions.reshape([b * t, 1]).expand([b * t, a]) / powers)
+            let bits = (actions.reshape([b * t, 1]).expand([b * t, a]) / powers)
                 .remainder_scalar(2)
-                .float()
-                .reshape([b, t, a])
+                .float();
+            return match self.config.key_encoding {
+                KeyEncoding::Bits => bits.reshape([b, t, a]),
+                KeyEncoding::Pairs => {
+                    let up = bits.clone().neg().add_scalar(1.0);
+                    Tensor::stack::<3>(vec![up, bits], 2).reshape([b, t, 2 * a])
+                }
+            };
         } else {
             actions
                 .reshape([b * t])
@@ -466,7 +473,7 @@ impl WorldModel {
     /// - output: `[batch, time, slots, d_model]`
     pub fn tokens(&self, latents: &Latents, actions: Tensor<2, Int>) -> Tensor<4> {
         let [b, t] = actions.dims();
-        let a = self.config.num_actions;
+        let a = self.config.action_inputs();
         let onehot = self.action_vectors(actions);
         let mut tokens = Vec::with_capacity(2);
         if let (Some(stem), Some(z)) = (&self.object_stem, &latents.objects) {
@@ -1256,22 +1263,43 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn multi_binary_actions_become_multi_hot_key_vectors() {
+    fn multi_binary_actions_become_key_vectors() {
         let device = Device::flex();
         let cfg = WorldModelConfig {
             num_actions: 3,
             multi_binary: true,
+            key_encoding: KeyEncoding::Bits,
             ..tiny_config(ModuleSelection::Visual)
         };
         let wm = cfg.init(&device);
         // Masks 0, 1 (key 0), 6 (keys 1 and 2), 7 (all).
-        let a = Tensor::<2, Int>::from_data(TensorData::new(vec![0i64, 1, 6, 7], [2, 2]), &device);
+        let codes =
+            || Tensor::<2, Int>::from_data(TensorData::new(vec![0i64, 1, 6, 7], [2, 2]), &device);
         let v: Vec<f32> = wm
-            .action_vectors(a)
+            .action_vectors(codes())
             .into_data()
             .try_to_vec::<f32>()
             .unwrap();
         assert_eq!(v, [0., 0., 0., 1., 0., 0., 0., 1., 1., 1., 1., 1.]);
+        // The reference's: per key a one-hot pair, [up, down].
+        let pairs = WorldModelConfig {
+            key_encoding: KeyEncoding::Pairs,
+            ..cfg.clone()
+        };
+        assert_eq!(pairs.action_inputs(), 6);
+        let v: Vec<f32> = pairs
+            .init(&device)
+            .action_vectors(codes())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        #[rustfmt::skip]
+        assert_eq!(v, [
+            1., 0., 1., 0., 1., 0.,
+            0., 1., 1., 0., 1., 0.,
+            1., 0., 0., 1., 0., 1.,
+            0., 1., 0., 1., 0., 1.,
+        ]);
         // Without multi_binary the same codes are indices, one-hot.
         let cfg = WorldModelConfig {
             multi_binary: false,

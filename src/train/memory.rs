@@ -39,7 +39,7 @@ fn attention_blocks(c: &WorldModelConfig) -> u64 {
 pub fn world_model_params(c: &WorldModelConfig) -> u64 {
     let (d, f) = (c.d_model as u64, c.ffn_hidden as u64);
     let mut n = attention_blocks(c) * (4 * d * d + 2 * d * f);
-    let a = c.num_actions as u64;
+    let a = c.action_inputs() as u64;
     if c.modules.has_objects() {
         let (o, h, e) = (
             c.obj_dim as u64,

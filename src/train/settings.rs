@@ -1,7 +1,7 @@
 //! From the user's TOML sections to the model, agent and replay configs.
 
 use crate::agent::AgentConfig;
-use crate::agent::policy::PolicyKind;
+use crate::agent::policy::{KeyPolicy, PolicyKind};
 use crate::config::Config;
 use crate::env::ActionSpace;
 use crate::model::{Backbone, LossWeights, WorldModelConfig};
@@ -22,6 +22,7 @@ pub fn world_model_config(c: &Config, space: ActionSpace, obj_dim: usize) -> Wor
         obj_dim: obj_dim.max(1),
         num_actions: space.size(),
         multi_binary: matches!(space, ActionSpace::MultiBinary(_)),
+        key_encoding: wm.key_encoding,
         object_hidden: wm.object_hidden,
         object_embed: wm.object_embed,
         object_categoricals: wm.object_categoricals,
@@ -64,9 +65,10 @@ pub fn agent_config(c: &Config, feature_dim: usize, space: ActionSpace) -> Agent
     let a = &c.agent;
     AgentConfig {
         feature_dim,
-        policy: match space {
-            ActionSpace::Discrete(n) => PolicyKind::Categorical(n),
-            ActionSpace::MultiBinary(n) => PolicyKind::MultiBinary(n),
+        policy: match (space, a.key_policy) {
+            (ActionSpace::Discrete(n), _) => PolicyKind::Categorical(n),
+            (ActionSpace::MultiBinary(n), KeyPolicy::Pairs) => PolicyKind::KeyPairs(n),
+            (ActionSpace::MultiBinary(n), KeyPolicy::Independent) => PolicyKind::MultiBinary(n),
         },
         hidden: a.hidden,
         layers: a.layers,
@@ -138,9 +140,10 @@ mod tests {
                 assert_eq!(wm, paper, "{modules:?}, {space:?}");
 
                 let feature_dim = wm.feature_dim();
+                // Held keys as the reference takes them: a pair of logits per key.
                 let policy = match space {
                     ActionSpace::Discrete(n) => PolicyKind::Categorical(n),
-                    ActionSpace::MultiBinary(n) => PolicyKind::MultiBinary(n),
+                    ActionSpace::MultiBinary(n) => PolicyKind::KeyPairs(n),
                 };
                 assert_eq!(
                     agent_config(&c, feature_dim, space),
