@@ -13,6 +13,10 @@ fn main() {
     embed("configs", "embedded_configs.rs", "include_str", |name| {
         name.ends_with(".toml")
     });
+    // `suites/*.toml`, so `octorm suite run smoke.toml` works from any directory too.
+    embed("suites", "embedded_suites.rs", "include_str", |name| {
+        name.ends_with(".toml")
+    });
     // The annotation sets the configs name (`annotations/<domain>/<task>/`: `objects.toml`,
     // `frames/`, `masks/`; the overlays are for people, not for loading), so a shipped config
     // works without the checkout.

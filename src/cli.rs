@@ -52,6 +52,10 @@ pub enum Command {
     /// Bring a checkpoint of the reference (weipu-zhang/OC-STORM) into octorm: its weights
     /// through the documented name map, as a run directory that `octorm eval` plays.
     ImportReference(commands::import_reference::ImportReferenceArgs),
+    /// Benchmark suites (games x seeds): run them locally or on Slurm, resumably, and see
+    /// where their runs stand.
+    #[command(subcommand)]
+    Suite(commands::suite::SuiteCommand),
 }
 
 /// The process entry point: parses arguments, runs, prints errors, picks the exit code
@@ -80,6 +84,8 @@ pub fn main() -> ExitCode {
                         .is_some()
                     || c.downcast_ref::<crate::plot::PlotError>()
                         .is_some_and(|e| e.is_bad_input())
+                    || c.downcast_ref::<crate::suite::file::SuiteError>().is_some()
+                    || c.downcast_ref::<crate::suite::executor::RootError>().is_some()
             }) {
                 ExitCode::from(2)
             } else {
@@ -103,5 +109,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Extract(args) => commands::extract::run(args),
         Command::HkBridge(args) => commands::hk_bridge::run(args),
+        Command::Suite(cmd) => commands::suite::run(cmd),
     }
 }

@@ -11,6 +11,7 @@ pub mod extract;
 pub mod hk_bridge;
 pub mod import_reference;
 pub mod plot;
+pub mod suite;
 pub mod train;
 
 use clap::Args;

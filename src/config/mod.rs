@@ -236,7 +236,8 @@ fn apply_override(config: &Config, arg: &str) -> Result<(String, Config), String
 
 use serde::Deserialize as _;
 
-fn line_col(source_name: &str, text: &str, offset: usize) -> String {
+/// `source_name:line:column` of byte `offset` in `text` (also for suite files, [`crate::suite::file`]).
+pub(crate) fn line_col(source_name: &str, text: &str, offset: usize) -> String {
     let before = &text[..offset.min(text.len())];
     let line = before.matches('\n').count() + 1;
     let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
@@ -263,7 +264,7 @@ fn key_offset(text: &str, dotted: &str) -> Option<usize> {
 
 /// The dotted key of the innermost entry (key or value) that covers `offset`, for errors that
 /// only carry a span.
-fn key_at(text: &str, offset: usize) -> Option<String> {
+pub(crate) fn key_at(text: &str, offset: usize) -> Option<String> {
     fn search(table: &toml::de::DeTable<'_>, offset: usize, prefix: &str) -> Option<String> {
         for (k, v) in table.iter() {
             let name = if prefix.is_empty() {
