@@ -496,6 +496,10 @@ pub struct TrainSection {
     pub recency_base: f64,
     /// Environment steps between checkpoints.
     pub checkpoint_every: u64,
+    /// A random policy's mean episode return, shown beside the recent returns in the progress
+    /// line and `train.log`. Unset: measured over the episodes that end during the warm-up
+    /// (random actions), else the Atari 100k table's random score of the game.
+    pub random_baseline: Option<f64>,
 }
 
 impl Default for TrainSection {
@@ -521,6 +525,7 @@ impl Default for TrainSection {
             recency_mixture: RecencyMixture::default(),
             recency_base: 1.25,
             checkpoint_every: 10_000,
+            random_baseline: None,
         }
     }
 }

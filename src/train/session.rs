@@ -145,6 +145,10 @@ pub struct Session {
     pub history: Vec<SavedStep>,
     /// Reward probes pooled since the last train log line.
     pub probes: Vec<RewardProbe>,
+    /// Returns of the episodes that ended during the warm-up (random actions): the progress
+    /// line's baseline. Sessions from before the baseline have none.
+    #[serde(default)]
+    pub random_returns: Vec<f64>,
 }
 
 /// The open episode as the training loop keeps it.
@@ -156,6 +160,11 @@ pub struct Episode {
     pub first: bool,
     pub recent: VecDeque<f64>,
     pub probes: Vec<RewardProbe>,
+    /// Returns of the episodes that ended during the warm-up.
+    pub random_returns: Vec<f64>,
+    /// The reward head's event error at the last train log line (not saved: the next line
+    /// after a resume sets it again).
+    pub event_error: Option<f32>,
 }
 
 impl Session {
@@ -184,6 +193,7 @@ impl Session {
             episode_length: episode.len,
             first: episode.first,
             recent_returns: episode.recent.iter().copied().collect(),
+            random_returns: episode.random_returns.clone(),
             history: actor
                 .history
                 .iter()
@@ -264,6 +274,8 @@ impl Session {
                 first: self.first,
                 recent: self.recent_returns.iter().copied().collect(),
                 probes: self.probes.clone(),
+                random_returns: self.random_returns.clone(),
+                event_error: None,
             },
             history,
         ))
@@ -324,6 +336,8 @@ mod tests {
             first: false,
             recent: [2.0, -1.0].into_iter().collect(),
             probes: Vec::new(),
+            random_returns: vec![-3.0],
+            event_error: Some(0.5),
         };
         let s = Session::capture(Ok(vec![9]), Ok(None), &episode, &actor);
         assert_eq!(s.unresumable, None);
@@ -331,6 +345,7 @@ mod tests {
         assert_eq!(back, s);
         let (ep, hist) = back.episode(&device).unwrap();
         assert_eq!((ep.ret, ep.len, ep.first), (1.5, 7, false));
+        assert_eq!(ep.random_returns, [-3.0]);
         assert_eq!(ep.recent, episode.recent);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         let Remembered::Latents(l) = &hist[0].0 else {

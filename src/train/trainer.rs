@@ -378,6 +378,10 @@ impl<'a> Trainer<'a> {
         if ep.recent.len() > 10 {
             ep.recent.pop_front();
         }
+        // Every step so far took a random action: the episode measures the random baseline.
+        if meta.env_steps <= warm_at(&self.config.train) {
+            ep.random_returns.push(ep.ret);
+        }
         self.rd.log(&format!(
             "step {}: episode {} return {} length {}",
             meta.env_steps, meta.episodes, ep.ret, ep.len
@@ -445,6 +449,14 @@ impl<'a> Trainer<'a> {
         // events.
         let probe = RewardProbe::pool(&self.ep.probes);
         self.ep.probes.clear();
+        if let Some(p) = probe {
+            self.ep.event_error = Some(p.event_error);
+        }
+        self.rd.log(&format!(
+            "step {}: {}",
+            self.meta.env_steps,
+            learning_summary(&self.ep, self.random_baseline())
+        ));
         let elapsed = self.timers.started.elapsed().as_secs_f64().max(1e-9);
         let values = train_metrics(
             stats,
@@ -501,7 +513,12 @@ impl<'a> Trainer<'a> {
         if !steps.is_multiple_of(self.config.logging.log_every.max(1)) && self.bar.is_none() {
             return;
         }
-        let msg = progress_message(self.meta.episodes, &self.ep.recent, self.meta.train_steps);
+        let msg = progress_message(
+            self.meta.episodes,
+            &self.ep,
+            self.random_baseline(),
+            self.meta.train_steps,
+        );
         match &self.bar {
             Some(b) => {
                 b.set_position(steps);
@@ -802,15 +819,81 @@ fn progress_style(warm_at: u64) -> indicatif::ProgressStyle {
         )
 }
 
-/// The progress line's message: episodes, the mean of the last (up to 10) returns, train steps.
-fn progress_message(episodes: u64, recent: &VecDeque<f64>, train_steps: u64) -> String {
-    if recent.is_empty() {
-        return format!("episodes {episodes}  no episode finished yet  train steps {train_steps}");
+/// Where a run's random baseline comes from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Baseline {
+    /// `train.random_baseline`.
+    Given(f64),
+    /// The mean over this many warm-up episodes.
+    Measured(f64, usize),
+    /// The Atari 100k table's random score.
+    Table(f64),
+}
+
+impl std::fmt::Display for Baseline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Baseline::Given(b) => write!(f, "random {b:.2} (given)"),
+            Baseline::Measured(b, 1) => write!(f, "random {b:.2} (1 warm-up episode)"),
+            Baseline::Measured(b, n) => write!(f, "random {b:.2} ({n} warm-up episodes)"),
+            Baseline::Table(b) => write!(f, "random {b:.2} (Atari 100k table)"),
+        }
     }
-    let mean = recent.iter().sum::<f64>() / recent.len() as f64;
+}
+
+/// The random baseline: given, else measured over the warm-up's episodes, else the table's.
+fn baseline(config: &Config, random_returns: &[f64]) -> Option<Baseline> {
+    if let Some(b) = config.train.random_baseline {
+        return Some(Baseline::Given(b));
+    }
+    if !random_returns.is_empty() {
+        let n = random_returns.len();
+        return Some(Baseline::Measured(
+            random_returns.iter().sum::<f64>() / n as f64,
+            n,
+        ));
+    }
+    (config.env.kind == crate::config::EnvKind::Atari)
+        .then(|| crate::env::games::reference_scores(&config.env.game))
+        .flatten()
+        .map(|(random, _)| Baseline::Table(random))
+}
+
+impl Trainer<'_> {
+    fn random_baseline(&self) -> Option<Baseline> {
+        baseline(self.config, &self.ep.random_returns)
+    }
+}
+
+/// The recent returns against the random baseline, and the reward head's event error: what
+/// says within the first half hour whether a run learns.
+fn learning_summary(ep: &Episode, baseline: Option<Baseline>) -> String {
+    let mut s = if ep.recent.is_empty() {
+        "no episode finished yet".to_string()
+    } else {
+        let mean = ep.recent.iter().sum::<f64>() / ep.recent.len() as f64;
+        format!("mean return (last {}) {mean:.2}", ep.recent.len())
+    };
+    if let Some(b) = baseline {
+        s.push_str(&format!(" vs {b}"));
+    }
+    if let Some(e) = ep.event_error {
+        s.push_str(&format!("  reward event error {e:.3}"));
+    }
+    s
+}
+
+/// The progress line's message: episodes, the recent returns against the random baseline, the
+/// reward head's event error, train steps.
+fn progress_message(
+    episodes: u64,
+    ep: &Episode,
+    baseline: Option<Baseline>,
+    train_steps: u64,
+) -> String {
     format!(
-        "episodes {episodes}  mean return (last {}) {mean:.2}  train steps {train_steps}",
-        recent.len(),
+        "episodes {episodes}  {}  train steps {train_steps}",
+        learning_summary(ep, baseline)
     )
 }
 
@@ -878,7 +961,7 @@ fn open_episode(
     device: &Device,
     rd: &mut RunDir,
 ) -> anyhow::Result<Episode> {
-    let (mut recent, mut probes) = (VecDeque::new(), Vec::new());
+    let (mut recent, mut probes, mut random_returns) = (VecDeque::new(), Vec::new(), Vec::new());
     if let Some(s) = saved {
         let mode = player.history.mode;
         match continue_session(&s, env, &mut player.perception, mode, device) {
@@ -896,6 +979,7 @@ fn open_episode(
                 ));
                 recent = s.recent_returns.into_iter().collect();
                 probes = s.probes;
+                random_returns = s.random_returns;
             }
         }
     }
@@ -909,6 +993,8 @@ fn open_episode(
         first: true,
         recent,
         probes,
+        random_returns,
+        event_error: None,
     })
 }
 
@@ -1094,14 +1180,43 @@ mod tests {
     }
 
     #[test]
-    fn the_progress_message_means_the_recent_returns() {
+    fn the_progress_message_means_the_recent_returns_against_the_random_baseline() {
+        let ep = |recent: &[f64], random: &[f64], event_error| Episode {
+            frame: crate::env::Frame {
+                width: 1,
+                height: 1,
+                data: vec![0; 3],
+            },
+            ret: 0.0,
+            len: 0,
+            first: true,
+            recent: recent.iter().copied().collect(),
+            probes: Vec::new(),
+            random_returns: random.to_vec(),
+            event_error,
+        };
+        let mut config = Config::default();
+        config.env.kind = crate::config::EnvKind::Catch;
+        let early = ep(&[], &[], None);
         assert_eq!(
-            progress_message(3, &VecDeque::from([1.0, 2.0, 4.5]), 12),
-            "episodes 3  mean return (last 3) 2.50  train steps 12"
-        );
-        assert_eq!(
-            progress_message(0, &VecDeque::new(), 0),
+            progress_message(0, &early, baseline(&config, &early.random_returns), 0),
             "episodes 0  no episode finished yet  train steps 0"
         );
+        let warm = ep(&[1.0, 2.0, 4.5], &[-1.0, 0.0], Some(1.25));
+        assert_eq!(
+            progress_message(3, &warm, baseline(&config, &warm.random_returns), 12),
+            "episodes 3  mean return (last 3) 2.50 vs random -0.50 (2 warm-up episodes)  reward event error 1.250  train steps 12"
+        );
+        config.train.random_baseline = Some(0.3);
+        assert_eq!(
+            learning_summary(&warm, baseline(&config, &warm.random_returns)),
+            "mean return (last 3) 2.50 vs random 0.30 (given)  reward event error 1.250"
+        );
+        // An Atari game whose warm-up ended no episode: the table's random score.
+        config.train.random_baseline = None;
+        config.env.kind = crate::config::EnvKind::Atari;
+        config.env.game = "boxing".into();
+        let (random, _) = crate::env::games::reference_scores("boxing").unwrap();
+        assert_eq!(baseline(&config, &[]), Some(Baseline::Table(random)));
     }
 }

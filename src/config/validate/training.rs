@@ -67,6 +67,11 @@ pub(super) fn validate_train(v: &mut Checker, t: &TrainSection, wm: &WorldModelS
     v.at_most("train.replay_capacity", t.replay_capacity, 100_000_000);
     cross::check_windows(v, t, wm);
     v.in_range("train.epsilon", t.epsilon, 0.0, 1.0, false);
+    if let Some(b) = t.random_baseline {
+        v.check(b.is_finite(), "train.random_baseline", || {
+            format!("must be a finite return (got {b})")
+        });
+    }
     v.at_least("train.max_episode_steps", t.max_episode_steps, 1);
     v.check(
         t.replay_capacity >= t.batch_length as u64,
