@@ -148,10 +148,8 @@ impl Normalisation {
     /// What it is, for people.
     pub fn describe(self) -> &'static str {
         match self {
-            Self::Standard => "the standard Atari random and human scores (e.g. Pong -20.7 / 14.6)",
-            Self::Paper => {
-                "the OC-STORM paper's rounded random and human scores (e.g. Pong -21 / 15)"
-            }
+            Self::Standard => "the standard Atari random and human scores",
+            Self::Paper => "the OC-STORM paper's rounded random and human scores",
         }
     }
 }
