@@ -3,7 +3,8 @@
 # zlib for ALE's ROM loading; for the `bridge` feature (`octorm hk-bridge`) on Linux, the
 # headers xcap builds against (libxcb with randr, PipeWire, libgbm, Wayland; libclang for
 # bindgen), pkg-config, and Xvfb for its end-to-end tests; for the `wgpu` feature's tests, the
-# Vulkan loader and Mesa's lavapipe (a Vulkan driver on the CPU), with vulkaninfo. Idempotent;
+# Vulkan loader and Mesa's lavapipe (a Vulkan driver on the CPU), with vulkaninfo; for the suite's
+# Slurm test, slurmctld, slurmd, slurm-client and munge. Idempotent;
 # installs nothing that is already there. `scripts/deps.sh --windows-cross` also installs
 # MinGW-w64, the linker of the Windows bridge build (`scripts/windows-bridge.sh`).
 set -euo pipefail
@@ -32,6 +33,11 @@ compgen -G '/usr/lib/*/libvulkan.so.1' >/dev/null || compgen -G /usr/lib/libvulk
   missing+=(libvulkan1)
 compgen -G '/usr/share/vulkan/icd.d/lvp_icd.*.json' >/dev/null || missing+=(mesa-vulkan-drivers)
 command -v vulkaninfo >/dev/null 2>&1 || missing+=(vulkan-tools)
+# tests/suite_slurm.rs runs a one-node Slurm cluster (Debian's packages) with munge.
+command -v munged >/dev/null 2>&1 || [ -x /usr/sbin/munged ] || missing+=(munge)
+command -v slurmctld >/dev/null 2>&1 || [ -x /usr/sbin/slurmctld ] || missing+=(slurmctld)
+command -v slurmd >/dev/null 2>&1 || [ -x /usr/sbin/slurmd ] || missing+=(slurmd)
+command -v sbatch >/dev/null 2>&1 || missing+=(slurm-client)
 
 if ((${#missing[@]})); then
   echo "scripts/deps.sh: installing ${missing[*]}" >&2

@@ -74,7 +74,12 @@ pub struct RunArgs {
     #[arg(long, value_name = "N", help_heading = "Slurm executor")]
     pub max_parallel: Option<usize>,
     /// Slurm: seconds before the time limit at which a task checkpoints and requeues itself.
-    #[arg(long, value_name = "SECS", default_value_t = 120, help_heading = "Slurm executor")]
+    #[arg(
+        long,
+        value_name = "SECS",
+        default_value_t = 120,
+        help_heading = "Slurm executor"
+    )]
     pub signal_before: u32,
     /// Slurm: leave `--requeue` out of the script.
     #[arg(long, help_heading = "Slurm executor")]
@@ -205,8 +210,9 @@ fn run_slurm(
         .map(|p| p.spec.id.as_str())
         .collect();
     println!(
-        "submitted array job {job}: {} tasks ({})\nscript: {}\nfollow it with `octorm suite status {}` or `squeue -j {job}`",
+        "submitted array job {job}: {} task{} ({})\nscript: {}\nfollow it with `octorm suite status {}` or `squeue -j {job}`",
         todo.len(),
+        if todo.len() == 1 { "" } else { "s" },
         ids.join(", "),
         slurm::script_path(root, suite).display(),
         root.display()

@@ -445,16 +445,24 @@ pub fn run_local(
                 (Phase::Eval, 0) => {
                     publish_eval(&run_dir)?;
                     finish(&run_dir, State::Done, Some(0), "")?;
-                    let summary = RunProgress::read(root, &a.planned.spec).eval.map_or(
-                        String::new(),
-                        |e| format!(": mean return {:.2} ± {:.2}", e.mean_return, e.std_return),
-                    );
+                    let summary = RunProgress::read(root, &a.planned.spec)
+                        .eval
+                        .map_or(String::new(), |e| {
+                            format!(": mean return {:.2} ± {:.2}", e.mean_return, e.std_return)
+                        });
                     say(&format!("{id}: done{summary}"));
                     outcome.done.push(id);
                 }
                 (Phase::Train, 0) => {
-                    finish(&run_dir, State::Stopped, Some(0), "trained; the evaluation was not started")?;
-                    say(&format!("{id}: trained; evaluation left for the next suite run"));
+                    finish(
+                        &run_dir,
+                        State::Stopped,
+                        Some(0),
+                        "trained; the evaluation was not started",
+                    )?;
+                    say(&format!(
+                        "{id}: trained; evaluation left for the next suite run"
+                    ));
                     outcome.stopped.push(id);
                 }
                 _ if stopped => {

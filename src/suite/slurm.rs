@@ -98,14 +98,20 @@ fn words(args: &[String]) -> String {
 /// The sbatch array script for the runs in `todo` (their suite indices are the array's task
 /// ids); every run of the suite has its case, so the script can be resubmitted by hand with
 /// another `--array`.
-pub fn script(root: &Path, suite: &Suite, plan: &[Planned], todo: &[usize], opts: &SlurmOptions) -> String {
+pub fn script(
+    root: &Path,
+    suite: &Suite,
+    plan: &[Planned],
+    todo: &[usize],
+    opts: &SlurmOptions,
+) -> String {
     let root_s = root.display().to_string();
     let mut s = String::new();
     let name = &suite.resolved.name;
     let _ = writeln!(s, "#!/bin/bash");
     let _ = writeln!(
         s,
-        "# The suite `{name}` (from {}) as a Slurm job array, written by `octorm suite run --executor\n# slurm`: one array task per run, each `octorm train` (resumed from the run's latest checkpoint\n# when it has one) then `octorm eval`. `octorm suite status {root_s}` reads what the tasks write.\n# Resubmit by hand with `sbatch --array=0-{} {}` (finished runs exit at once).",
+        "# The suite `{name}` (from {}) as a Slurm job array, written by\n# `octorm suite run --executor slurm`: one array task per run, each `octorm train` (resumed\n# from the run's latest checkpoint when it has one) then `octorm eval`.\n# `octorm suite status {root_s}` reads what the tasks write. To resubmit by hand:\n# `sbatch --array=0-{} {}` (finished runs train no further).",
         suite.source_name,
         suite.runs.len().saturating_sub(1),
         quote(&script_path(root, suite).display().to_string()),
@@ -118,6 +124,8 @@ pub fn script(root: &Path, suite: &Suite, plan: &[Planned], todo: &[usize], opts
     let _ = writeln!(s, "#SBATCH --job-name=octorm-{name}");
     let _ = writeln!(s, "#SBATCH --array={array}");
     let _ = writeln!(s, "#SBATCH --output={root_s}/slurm/%A_%a.out");
+    // A requeued task appends to its log instead of starting it again.
+    let _ = writeln!(s, "#SBATCH --open-mode=append");
     let _ = writeln!(s, "#SBATCH --cpus-per-task={}", opts.cpus_per_task.max(1));
     for (flag, value) in [
         ("partition", &opts.partition),
@@ -131,7 +139,10 @@ pub fn script(root: &Path, suite: &Suite, plan: &[Planned], todo: &[usize], opts
         }
     }
     if opts.requeue {
-        let _ = writeln!(s, "# A preempted or requeued task starts again and resumes from its checkpoint.");
+        let _ = writeln!(
+            s,
+            "# A preempted or requeued task starts again and resumes from its checkpoint."
+        );
         let _ = writeln!(s, "#SBATCH --requeue");
     }
     let _ = writeln!(
@@ -159,22 +170,31 @@ DEVICE={device}
 # Each run's compute threads: the CPUs Slurm gave the task.
 export RAYON_NUM_THREADS=${{SLURM_CPUS_PER_TASK:-1}}
 
+# The suite's overrides, given to every new run.
+SUITE=(
+{suite_sets})
+
 # The runs: ID, planned env steps, and the arguments of a new run's `octorm train`.
 case "$SLURM_ARRAY_TASK_ID" in
 "#,
         octorm = quote(&opts.octorm.display().to_string()),
         root = quote(&root_s),
         device = quote(&opts.device),
+        suite_sets = suite
+            .resolved
+            .overrides
+            .iter()
+            .map(|o| format!("  --set {}\n", quote(o)))
+            .collect::<String>(),
     );
     for p in plan {
-        let args = new_run_args(&p.spec);
         let _ = writeln!(
             s,
             "  {}) ID={} TOTAL={}\n     NEW=({}) ;;",
             p.index,
             quote(&p.spec.id),
             p.spec.total_steps,
-            words(&args)
+            new_run_words(suite, &p.spec)
         );
     }
     let _ = write!(
@@ -244,6 +264,28 @@ exit "$code"
         eval = words(&eval)
     );
     s
+}
+
+/// A new run's `octorm train` arguments in the script: the suite's overrides as `${SUITE[@]}`,
+/// then the run's own.
+fn new_run_words(suite: &Suite, spec: &super::file::RunSpec) -> String {
+    let common = &suite.resolved.overrides;
+    if !common.is_empty() && spec.overrides.starts_with(common) {
+        let mut own = vec!["--config".to_string(), spec.config.clone()];
+        let mut text = words(&own);
+        text.push_str(" \"${SUITE[@]}\"");
+        own.clear();
+        for o in &spec.overrides[common.len()..] {
+            own.extend(["--set".into(), o.clone()]);
+        }
+        if !own.is_empty() {
+            text.push(' ');
+            text.push_str(&words(&own));
+        }
+        text
+    } else {
+        words(&new_run_args(spec))
+    }
 }
 
 /// `name`'s path on PATH, if it is there.
@@ -342,7 +384,13 @@ pub fn to_submit(plan: &[Planned], active: &Option<BTreeSet<String>>) -> Vec<usi
 /// Writes the script and submits it held, records each task as queued with its job id, then
 /// releases the array (so no task can start before its state says queued and overwrite a
 /// later `running`). Returns the array's job id.
-pub fn submit(root: &Path, suite: &Suite, plan: &[Planned], todo: &[usize], script_text: &str) -> Result<String, SlurmError> {
+pub fn submit(
+    root: &Path,
+    suite: &Suite,
+    plan: &[Planned],
+    todo: &[usize],
+    script_text: &str,
+) -> Result<String, SlurmError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| SlurmError::Io { path, source }
@@ -351,11 +399,15 @@ pub fn submit(root: &Path, suite: &Suite, plan: &[Planned], todo: &[usize], scri
     std::fs::create_dir_all(root.join("slurm")).map_err(io(&root.join("slurm")))?;
     std::fs::write(&path, script_text).map_err(io(&path))?;
     let path_s = path.display().to_string();
-    let out = client("sbatch", &["--parsable", "--hold", &path_s], Duration::from_secs(60))
-        .map_err(|said| SlurmError::Refused {
-            script: path.clone(),
-            said,
-        })?;
+    let out = client(
+        "sbatch",
+        &["--parsable", "--hold", &path_s],
+        Duration::from_secs(60),
+    )
+    .map_err(|said| SlurmError::Refused {
+        script: path.clone(),
+        said,
+    })?;
     let job = out.split(';').next().unwrap_or("").trim().to_string();
     for p in plan.iter().filter(|p| todo.contains(&p.index)) {
         let dir = super::status::run_dir(root, &p.spec.id);
