@@ -85,7 +85,10 @@ pub fn main() -> ExitCode {
                     || c.downcast_ref::<crate::plot::PlotError>()
                         .is_some_and(|e| e.is_bad_input())
                     || c.downcast_ref::<crate::suite::file::SuiteError>().is_some()
-                    || c.downcast_ref::<crate::suite::executor::RootError>().is_some()
+                    || c.downcast_ref::<crate::suite::executor::RootError>()
+                        .is_some()
+                    || c.downcast_ref::<crate::suite::report::ReportError>()
+                        .is_some_and(|e| e.is_bad_input())
             }) {
                 ExitCode::from(2)
             } else {

@@ -5,6 +5,7 @@ use crate::device::DeviceChoice;
 use crate::signals;
 use crate::suite::executor::{self, LocalOptions, Next, Planned};
 use crate::suite::file::{self, Suite, SuiteRecord};
+use crate::suite::report::{self, ReportOptions};
 use crate::suite::slurm::{self, SlurmOptions};
 use crate::suite::status::{self, RunProgress};
 use anyhow::Context;
@@ -19,6 +20,9 @@ pub enum SuiteCommand {
     Run(RunArgs),
     /// Print a table of a suite's runs: state, Slurm job, env steps, last evaluation.
     Status(StatusArgs),
+    /// Report a suite: per-game scores beside the paper's, human-normalised aggregates with
+    /// stratified-bootstrap intervals, plots (Markdown, CSV, JSON, PNG; docs/statistics.md).
+    Report(ReportArgs),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -96,10 +100,58 @@ pub struct StatusArgs {
     pub dir: PathBuf,
 }
 
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// The suite's directory (its --root).
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// Where the report goes (default: DIR/report).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Another suite's directory to compare with (its aggregates beside these, and the
+    /// probability of improvement).
+    #[arg(long, value_name = "OTHER_DIR")]
+    pub compare: Option<PathBuf>,
+    /// Stratified-bootstrap samples per confidence interval.
+    #[arg(long, value_name = "N", default_value_t = ReportOptions::default().bootstrap_samples)]
+    pub bootstrap_samples: usize,
+    /// The bootstrap's seed.
+    #[arg(long, value_name = "S", default_value_t = ReportOptions::default().seed)]
+    pub seed: u64,
+    /// Normalise with the paper's rounded random and human scores instead of the standard
+    /// ones.
+    #[arg(long)]
+    pub paper_normalisation: bool,
+}
+
 pub fn run(cmd: SuiteCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         SuiteCommand::Run(args) => run_suite(args),
         SuiteCommand::Status(args) => print_status(&args.dir),
+        SuiteCommand::Report(args) => report(args),
+    }
+}
+
+/// Writes the report; exits 1 when some runs have no evaluation yet (they are listed, and the
+/// report covers the rest).
+fn report(args: ReportArgs) -> anyhow::Result<ExitCode> {
+    let opts = ReportOptions {
+        out: args.out,
+        compare: args.compare,
+        bootstrap_samples: args.bootstrap_samples,
+        seed: args.seed,
+        paper_normalisation: args.paper_normalisation,
+    };
+    let outcome = report::write_report(&args.dir, &opts)?;
+    print!("{}", outcome.summary());
+    if outcome.missing.is_empty() && outcome.compare_missing.is_empty() {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!(
+            "error: {} runs have no evaluation yet; the report covers the rest",
+            outcome.missing.len() + outcome.compare_missing.len()
+        );
+        Ok(ExitCode::FAILURE)
     }
 }
 
