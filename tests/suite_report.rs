@@ -39,6 +39,10 @@ fn num(v: &Value, key: &str) -> f64 {
 /// Equal to float precision: the sums run in another order than numpy's.
 fn assert_exact(ours: f64, theirs: f64, what: &str) {
     let tol = 1e-12 * theirs.abs().max(1.0);
+    eprintln!(
+        "{what}: octorm {ours:.17}, rliable {theirs:.17}, off by {:.1e}",
+        ours - theirs
+    );
     assert!(
         (ours - theirs).abs() <= tol,
         "{what}: octorm {ours:.17} against rliable {theirs:.17}"
@@ -495,7 +499,7 @@ fn the_papers_normalisation_moves_the_aggregates_a_little() {
     for a in Aggregate::ALL {
         let s = num(&standard["suite"]["aggregates"][a.key()], "point");
         let p = num(&paper["suite"]["aggregates"][a.key()], "point");
-        moved.push(format!("{} {:.4} -> {:.4} ({:+.4})", a.key(), s, p, p - s));
+        moved.push(format!("{} {:.5} -> {:.5} ({:+.5})", a.key(), s, p, p - s));
         assert!((p - s).abs() < 0.02, "{}: {s} -> {p}", a.key());
     }
     // The figures docs/statistics.md quotes.
@@ -575,6 +579,14 @@ fn runs_without_an_evaluation_are_listed_and_the_rest_reported() {
     assert!(md.contains("catch has no random and human scores"), "{md}");
     // No metrics anywhere: no learning curves, and nothing wrong with that.
     assert!(!fake.dir.join("report/learning_curves.png").exists());
+
+    // The whole page, as people read it (OCTORM_BLESS=1 rewrites the expected file).
+    let expected = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/suite/partial_report.md");
+    if std::env::var_os("OCTORM_BLESS").is_some() {
+        std::fs::write(&expected, &md).unwrap();
+    }
+    let want = std::fs::read_to_string(&expected).unwrap();
+    assert_eq!(md, want, "report.md differs from {}", expected.display());
 }
 
 #[test]
@@ -649,6 +661,17 @@ fn two_suites_compare_as_rliable_compares_them() {
     );
     assert_eq!(png_size(&x.dir.join("report/aggregates.png")), (1200, 290));
 
+    // A suite compared with itself (same name): two labels, and no improvement either way.
+    let opts = ReportOptions {
+        compare: Some(x.dir.clone()),
+        out: Some(x._tmp.path().join("self")),
+        ..ReportOptions::default()
+    };
+    let outcome = write_report(&x.dir, &opts).unwrap();
+    assert_eq!(outcome.probability_of_improvement.unwrap().point, 0.5);
+    let md = std::fs::read_to_string(x._tmp.path().join("self/report.md")).unwrap();
+    assert!(md.contains("| x (compared) | 130 | 26 |"), "{md}");
+
     // Games the other suite lacks are left out of the comparison, and said so.
     let z = Fake::new("z", &[("pong", 0), ("catch", 0)]);
     z.eval("pong-s0", 0.0);
@@ -676,6 +699,7 @@ fn two_suites_compare_as_rliable_compares_them() {
     };
     let e = write_report(&x.dir, &opts).unwrap_err();
     assert!(matches!(e, ReportError::NothingShared { .. }), "{e}");
+    assert!(e.to_string().starts_with("--compare "), "{e}");
     assert!(
         e.to_string()
             .contains("no evaluated Atari 100k game in common"),

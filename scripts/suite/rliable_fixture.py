@@ -3,13 +3,15 @@
 against rliable (Agarwal et al., "Deep RL at the Edge of the Statistical Precipice", 2021):
 two score matrices and what rliable computes from them.
 
-    python -m venv /tmp/rlenv && /tmp/rlenv/bin/pip install rliable==1.2.0
+    python -m venv /tmp/rlenv && /tmp/rlenv/bin/pip install rliable==1.2.0 "pandas<3"
     /tmp/rlenv/bin/python scripts/suite/rliable_fixture.py --out tests/data/suite/rliable_fixture.json
     cargo test --test suite_report     # octorm against it; no Python needed
 
-Checked with rliable 1.2.0, arch 7.2.0, numpy 2.4.6 and scipy 1.17.1 (the script records the
-versions it ran with in the fixture). About ten minutes on one core, nearly all of it the
-probability of improvement's bootstraps (26 Mann-Whitney tests per replicate).
+Checked with rliable 1.2.0, arch 7.2.0, numpy 2.4.6, scipy 1.17.1 and pandas 2.3.3 (the script
+records the versions it ran with in the fixture). pandas is pinned because arch 7.2.0 does not
+import with pandas 3 (`deprecate_kwarg() missing 1 required positional argument`), and
+`import rliable` imports arch. About ten minutes on one core, nearly all of it the probability of
+improvement's bootstraps (26 Mann-Whitney tests per replicate).
 
 The matrices are made up, from a fixed seed, to look like human-normalised Atari 100k scores
 (5 runs x 26 games: most games between 0 and 1, a few far above, some below 0): `scores_x`, and
@@ -160,6 +162,7 @@ def main():
             "arch": arch.__version__,
             "numpy": np.__version__,
             "scipy": scipy.__version__,
+            "pandas": __import__("pandas").__version__,
         },
         "seed": args.seed,
         "reps": args.reps,

@@ -233,7 +233,12 @@ pub fn write_report(dir: &Path, opts: &ReportOptions) -> Result<ReportOutcome, R
     let this = Suite::read(dir)?.summarise(norm, &bootstrap)?;
     let (other, poi) = match &opts.compare {
         Some(d) => {
-            let o = Suite::read(d)?.summarise(norm, &bootstrap)?;
+            let mut o = Suite::read(d)?;
+            // Two suites of one name (the same suite file, two roots) still need two labels.
+            if o.name == this.suite.name {
+                o.name = format!("{} (compared)", o.name);
+            }
+            let o = o.summarise(norm, &bootstrap)?;
             let p = compare(&this, &o, &bootstrap, d)?;
             (Some(o), Some(p))
         }
@@ -1032,7 +1037,7 @@ impl Report<'_> {
             .map_or(String::new(), |f| format!(" from `{f}`"));
         let _ = writeln!(
             s,
-            "{} of {}{from}: {} evaluated, {} missing an evaluation{}.",
+            "{} of {}{from}: {} evaluated, {} missing an evaluation{}.\n",
             count(suite.runs.len(), "run"),
             count(this.games.len(), "game"),
             suite.evaluated.len(),

@@ -233,8 +233,9 @@ pub struct Bootstrap {
 }
 
 impl Default for Bootstrap {
-    /// 2,000 samples, seed 0, 95 %. rliable's default is 50,000 samples; at 2,000 the ends of
-    /// an interval move by a few hundredths of its width from seed to seed (docs/statistics.md).
+    /// 2,000 samples, seed 0, 95 %. rliable's default is 50,000 samples; at 2,000 an interval's
+    /// ends move from seed to seed by about 1.5 % of its width (one standard deviation, on
+    /// the fixture of docs/statistics.md), and the four aggregates of 130 runs take 20 ms.
     fn default() -> Self {
         Self {
             samples: 2000,
