@@ -38,7 +38,7 @@ pub struct RunArgs {
     /// Suite file: a path, or a shipped suite (`smoke.toml`, `atari100k.toml`).
     #[arg(value_name = "SUITE")]
     pub suite: String,
-    /// The suite's directory: suite.toml, suite.json and runs/<id>/ (created if missing).
+    /// The suite's directory: suite.toml, suite.json and `runs/<id>/` (created if missing).
     #[arg(long, value_name = "DIR")]
     pub root: PathBuf,
     #[arg(long, value_enum, default_value = "local")]

@@ -1,4 +1,4 @@
-//! Running a suite: claiming its root directory ([`prepare`]: the checks that keep one suite's
+//! Running a suite: claiming its root directory ([`plan`]: the checks that keep one suite's
 //! runs out of another's directory, and what each run needs next), the `octorm train` and
 //! `octorm eval` command lines both executors run, and the local executor ([`run_local`]): up
 //! to `jobs` runs at once as child processes.

@@ -4,12 +4,15 @@
 //! A suite's root directory `DIR` holds:
 //! - `suite.toml`: the suite as resolved (every default filled in), and `suite.json`: its name,
 //!   the suite file it came from and its runs (`id`, `game` (the ROM name, e.g. `pong`),
-//!   `config`, `seed`, overrides), which marks the directory as this suite's;
+//!   `config`, `seed`, overrides, `total_steps`) and its evaluation, which marks the directory
+//!   as this suite's ([`file::SuiteRecord`]);
 //! - `runs/<id>/`: one octorm run directory per (config, seed), `id` = `<config stem>-s<seed>`
 //!   (config.toml, metrics.jsonl, train.log, checkpoints/), plus `state.json` (the run's state:
-//!   pending, running, done or failed, with the Slurm job id where there is one) and `eval.json`
-//!   (its final evaluation, as `octorm eval` writes it) once it is done;
-//! - for Slurm, the sbatch array script the suite submitted.
+//!   pending, queued, running, stopped, done or failed, with the Slurm job id where there is one;
+//!   [`status::RunState`]), `eval.json` (its final evaluation, as `octorm eval` writes it) once
+//!   it is done, and for the local executor `suite.log` (its train and eval output);
+//! - for Slurm, the sbatch array script the suite submitted (`<name>.sbatch`) and the tasks'
+//!   logs (`slurm/<job>_<task>.out`).
 //!
 //! The files, by role: [`file`] (suite files: parse and validate), [`executor`] (local runs),
 //! [`slurm`] (the sbatch array), [`status`] (the table of runs), [`stats`] (aggregates and
