@@ -34,7 +34,6 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 struct Golden {
-    agent: String,
     t: ReferenceTensors,
     manifest: serde_json::Value,
 }
@@ -50,11 +49,7 @@ impl Golden {
         )
         .expect("manifest JSON");
         let t = ReferenceTensors::read(&dir.join(format!("{agent}.safetensors"))).expect("goldens");
-        Self {
-            agent: agent.into(),
-            t,
-            manifest,
-        }
+        Self { t, manifest }
     }
 
     fn shape(&self, key: &str) -> usize {

@@ -438,13 +438,13 @@ impl WorldModel {
             let bits = (actions.reshape([b * t, 1]).expand([b * t, a]) / powers)
                 .remainder_scalar(2)
                 .float();
-            return match self.config.key_encoding {
+            match self.config.key_encoding {
                 KeyEncoding::Bits => bits.reshape([b, t, a]),
                 KeyEncoding::Pairs => {
                     let up = bits.clone().neg().add_scalar(1.0);
                     Tensor::stack::<3>(vec![up, bits], 2).reshape([b, t, 2 * a])
                 }
-            };
+            }
         } else {
             actions
                 .reshape([b * t])
