@@ -340,11 +340,12 @@ fn a_slurm_suite_survives_scancel_and_the_time_limit_signal() {
     );
     let status = cluster.octorm(&work, &["suite", "status", root.to_str().unwrap()]);
     assert!(status.stdout.contains("stopped"), "{}", status.stdout);
-    // Slurm holds a requeued job back a while; let it start now (this fails where Slurm has
-    // lost the requeued task already, see below).
+    // Slurm holds a requeued job back a while; let it start in 10 s. Not at once: slurmd
+    // refuses to launch a job it killed moments before ("Job N already killed, do not launch
+    // batch job") and the task ends with exit 1, lost; Slurm's own delay is there for that.
     let _ = cluster.client(
         "scontrol",
-        &["update", &format!("jobid={job}_0"), "StartTime=now"],
+        &["update", &format!("jobid={job}_0"), "StartTime=now+10"],
     );
 
     // Again: the cancelled run is submitted, and the requeued one only if Slurm lost it.
@@ -383,10 +384,9 @@ fn a_slurm_suite_survives_scancel_and_the_time_limit_signal() {
         }
         format!("{text}\n{}", cluster.logs())
     };
-    // Now and then (about one run in three here) Slurm loses the task that requeued itself:
-    // its state says queued and squeue has no such job. `suite run` again resubmits what Slurm
-    // no longer has, as a user would after a preemption, and the run still resumes from its
-    // checkpoint.
+    // Should the requeued task still be lost (its state says queued, squeue has no such job),
+    // `suite run` again resubmits what Slurm no longer has, as a user would, and the run
+    // resumes from its checkpoint; the count is printed.
     let mut last_rerun = Instant::now();
     wait_or(
         Duration::from_secs(600),
