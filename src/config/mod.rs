@@ -96,30 +96,48 @@ pub struct LoadedConfig {
 /// (`atari/pong.toml`, `atari/pong` or `configs/atari/pong.toml`). Returns the display name and
 /// the text.
 pub fn resolve(name: &str) -> Result<(String, String), ConfigError> {
+    find_shipped(name, "configs", EMBEDDED)
+        .map_err(|(path, source)| ConfigError::Io { path, source })?
+        .ok_or_else(|| ConfigError::NotFound {
+            name: name.to_string(),
+            cwd: working_dir(),
+            shipped: shipped_configs().collect::<Vec<_>>().join(", "),
+        })
+}
+
+/// The display name and text of `name`: a file relative to the working directory first, else
+/// one of `embedded`, the shipped files of `folder` (named with or without `folder/` and
+/// `.toml`); `None` where it is neither. Configs and suites are found this way.
+pub(crate) fn find_shipped(
+    name: &str,
+    folder: &str,
+    embedded: &[(&str, &str)],
+) -> Result<Option<(String, String)>, (PathBuf, std::io::Error)> {
     let path = Path::new(name);
     if path.is_file() {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        return Ok((path.display().to_string(), text));
+        let text = std::fs::read_to_string(path).map_err(|e| (path.to_path_buf(), e))?;
+        return Ok(Some((path.display().to_string(), text)));
     }
-    let key = name.strip_prefix("configs/").unwrap_or(name);
+    let key = name
+        .strip_prefix(folder)
+        .and_then(|k| k.strip_prefix('/'))
+        .unwrap_or(name);
     let with_ext = if key.ends_with(".toml") {
         key.to_string()
     } else {
         format!("{key}.toml")
     };
-    if let Some((shipped, text)) = EMBEDDED.iter().find(|(n, _)| *n == with_ext) {
-        return Ok((format!("<shipped>/{shipped}"), text.to_string()));
-    }
-    Err(ConfigError::NotFound {
-        name: name.to_string(),
-        cwd: std::env::current_dir()
-            .map(|d| d.display().to_string())
-            .unwrap_or_else(|_| "the working directory".into()),
-        shipped: shipped_configs().collect::<Vec<_>>().join(", "),
-    })
+    Ok(embedded
+        .iter()
+        .find(|(n, _)| *n == with_ext)
+        .map(|(shipped, text)| (format!("<shipped>/{shipped}"), text.to_string())))
+}
+
+/// The working directory for messages.
+pub(crate) fn working_dir() -> String {
+    std::env::current_dir()
+        .map(|d| d.display().to_string())
+        .unwrap_or_else(|_| "the working directory".into())
 }
 
 /// Resolves, parses, overrides and validates a config.

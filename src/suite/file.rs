@@ -223,30 +223,13 @@ impl SuiteRecord {
 /// Finds `name` as [`config::resolve`] finds configs: a path relative to the working directory
 /// first, then a shipped suite (`smoke.toml`, `smoke` or `suites/smoke.toml`).
 pub fn resolve(name: &str) -> Result<(String, String), SuiteError> {
-    let path = Path::new(name);
-    if path.is_file() {
-        let text = std::fs::read_to_string(path).map_err(|source| SuiteError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        return Ok((path.display().to_string(), text));
-    }
-    let key = name.strip_prefix("suites/").unwrap_or(name);
-    let with_ext = if key.ends_with(".toml") {
-        key.to_string()
-    } else {
-        format!("{key}.toml")
-    };
-    if let Some((shipped, text)) = EMBEDDED.iter().find(|(n, _)| *n == with_ext) {
-        return Ok((format!("<shipped>/{shipped}"), text.to_string()));
-    }
-    Err(SuiteError::NotFound {
-        name: name.to_string(),
-        cwd: std::env::current_dir()
-            .map(|d| d.display().to_string())
-            .unwrap_or_else(|_| "the working directory".into()),
-        shipped: shipped_suites().collect::<Vec<_>>().join(", "),
-    })
+    config::find_shipped(name, "suites", EMBEDDED)
+        .map_err(|(path, source)| SuiteError::Io { path, source })?
+        .ok_or_else(|| SuiteError::NotFound {
+            name: name.to_string(),
+            cwd: config::working_dir(),
+            shipped: shipped_suites().collect::<Vec<_>>().join(", "),
+        })
 }
 
 /// Resolves, parses and validates a suite, loading every run's config.
