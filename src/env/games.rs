@@ -64,8 +64,13 @@ static SCORES: &str = include_str!("../../data/atari100k_scores.csv");
 /// `(random, human)` scores of an Atari 100k game (the human-normalised score's ends), from
 /// `data/atari100k_scores.csv`.
 pub fn reference_scores(rom: &str) -> Option<(f64, f64)> {
-    SCORES
-        .lines()
+    scores_in(SCORES, rom)
+}
+
+/// `(random, human)` of `rom` in a `rom,random,human` CSV (lines with `#` are comments, the
+/// first other line the header).
+pub(crate) fn scores_in(csv: &str, rom: &str) -> Option<(f64, f64)> {
+    csv.lines()
         .filter(|l| !l.starts_with('#'))
         .skip(1)
         .find_map(|l| {

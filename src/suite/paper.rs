@@ -156,14 +156,7 @@ impl Normalisation {
 
 /// `(random, human)` from `data/atari100k_standard_scores.csv`.
 pub fn standard_scores(rom: &str) -> Option<(f64, f64)> {
-    STANDARD
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .skip(1)
-        .find_map(|l| {
-            let mut f = l.split(',');
-            (f.next()? == rom).then(|| Some((f.next()?.parse().ok()?, f.next()?.parse().ok()?)))?
-        })
+    games::scores_in(STANDARD, rom)
 }
 
 #[cfg(test)]
