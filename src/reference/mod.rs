@@ -275,20 +275,10 @@ fn apply<M: ModuleSnapshot>(
         })
         .collect();
     let result = module.apply(tensors, None, None, false);
-    if !result.errors.is_empty() || !result.missing.is_empty() {
-        return Err(ImportError::Apply(format!(
-            "{} errors, {} missing (first: {})",
-            result.errors.len(),
-            result.missing.len(),
-            result
-                .errors
-                .first()
-                .map(|e| format!("{e:?}"))
-                .or_else(|| result.missing.first().map(|m| m.0.clone()))
-                .unwrap_or_default()
-        )));
+    match crate::train::checkpoint::apply_mismatch(&result) {
+        Some(why) => Err(ImportError::Apply(why)),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// Named tensors in octorm's layout: `(shape, values)` by octorm path.

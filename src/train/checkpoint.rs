@@ -563,23 +563,32 @@ pub fn load_weights<M: ModuleSnapshot>(module: &mut M, path: &Path) -> Result<()
             path: path.to_path_buf(),
             why: format!("cannot read weights ({e}); the file may be truncated or foreign"),
         })?;
-    if !result.errors.is_empty() || !result.missing.is_empty() {
+    if let Some(why) = apply_mismatch(&result) {
         return Err(CheckpointError::Corrupt {
             path: path.to_path_buf(),
-            why: format!(
-                "weights do not match the model: {} missing, {} errors (first: {})",
-                result.missing.len(),
-                result.errors.len(),
-                result
-                    .missing
-                    .first()
-                    .map(|m| m.0.clone())
-                    .or_else(|| result.errors.first().map(|e| format!("{e:?}")))
-                    .unwrap_or_default()
-            ),
+            why: format!("weights do not match the model: {why}"),
         });
     }
     Ok(())
+}
+
+/// What of the tensors applied to a module did not fit it (`None`: all did), as
+/// `N missing, M errors (first: ..)`.
+pub(crate) fn apply_mismatch(result: &burn::store::ApplyResult) -> Option<String> {
+    if result.errors.is_empty() && result.missing.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "{} missing, {} errors (first: {})",
+        result.missing.len(),
+        result.errors.len(),
+        result
+            .missing
+            .first()
+            .map(|m| m.0.clone())
+            .or_else(|| result.errors.first().map(|e| format!("{e:?}")))
+            .unwrap_or_default()
+    ))
 }
 
 /// Loads an optimiser state saved by [`save`].
