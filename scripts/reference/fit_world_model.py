@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from reference_cpu import fp32
 
 
 def parse_args():
@@ -118,9 +119,7 @@ def main():
     else:
         wm.state_encoder = ref.Encoder(in_dim=d, out_dim=256)
     wm.state_decoder = ref.Decoder(in_dim=256, out_dim=d)
-    wm.use_amp = False
-    wm.amp_tensor_dtype = torch.float32
-    wm.scaler = torch.amp.GradScaler("cpu", enabled=False)
+    fp32(torch, wm)
     lr = args.lr if args.lr is not None else meta["learning_rate"]
     wm.optimizer = torch.optim.Adam(wm.parameters(), lr=lr)
 

@@ -47,19 +47,18 @@ Needs torch, numpy, einops, colorama and safetensors:
 """
 
 import argparse
+import contextlib
 import copy
-import functools
 import hashlib
 import importlib
-import importlib.machinery
 import json
 import subprocess
 import sys
-import types
 import warnings
 from pathlib import Path
 
 import numpy as np
+from reference_cpu import fp32, run_on_cpu, stub_tqdm
 
 AGENTS = ["vector", "visual", "vector_visual"]
 IMAGE = 64  # the reference's visual encoder assumes 64 x 64 frames
@@ -107,24 +106,6 @@ def parse_args():
         "torch.save, as the reference's train.py saves a checkpoint (for import-reference's test)",
     )
     return p.parse_args()
-
-
-def run_on_cpu(torch):
-    """The reference hard-codes CUDA for some buffers; put them on the CPU (this process only)."""
-
-    def cpu_device(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            device = kwargs.get("device")
-            if device is not None and torch.device(device).type == "cuda":
-                kwargs["device"] = "cpu"
-            return fn(*args, **kwargs)
-
-        return wrapper
-
-    torch.zeros = cpu_device(torch.zeros)
-    torch.empty = cpu_device(torch.empty)
-    torch.Tensor.cuda = lambda self, *args, **kwargs: self
 
 
 class Draws:
@@ -213,6 +194,29 @@ class Recorder:
         return lambda: setattr(obj, method, original)
 
 
+@contextlib.contextmanager
+def recorded_clip(torch, rec, module, phase, prefix):
+    """While it is open, the reference's `clip_grad_norm_` first records the gradient of every
+    parameter of `module` as backward left it (`<phase>/grad/<prefix>.<name>`), then the clip's
+    norm (`<phase>/grad_norm`)."""
+    original = torch.nn.utils.clip_grad_norm_
+
+    def clip(params, max_norm, *a, **kw):
+        params = list(params)
+        for name, p in module.named_parameters():
+            if p.grad is not None:
+                rec.put(f"{phase}/grad/{prefix}.{name}", p.grad)
+        norm = original(params, max_norm, *a, **kw)
+        rec.put(f"{phase}/grad_norm", norm.reshape(1))
+        return norm
+
+    torch.nn.utils.clip_grad_norm_ = clip
+    try:
+        yield
+    finally:
+        torch.nn.utils.clip_grad_norm_ = original
+
+
 class Scalars:
     """The `logger` the reference's updates take: keeps every value it is given."""
 
@@ -228,12 +232,6 @@ def no_dropout(torch, module):
     for m in module.modules():
         if isinstance(m, torch.nn.Dropout):
             m.p = 0.0
-
-
-def fp32(torch, module):
-    module.use_amp = False
-    module.amp_tensor_dtype = torch.float32
-    module.scaler = torch.amp.GradScaler("cpu", enabled=False)
 
 
 def action_dims_of(args):
@@ -437,24 +435,11 @@ def record_update(torch, wm, agent_name, tb, rec, draws):
     samples = []
     undo.append(rec.wrap(wm, "straight_through_gradient", "update/sample", pick=lambda o: samples.append(o) or o))
 
-    # Gradients as backward leaves them, before the clip; the clip's norm.
-    original_clip = torch.nn.utils.clip_grad_norm_
-
-    def clip(params, max_norm, *a, **kw):
-        params = list(params)
-        for name, p in wm.named_parameters():
-            if p.grad is not None:
-                rec.put(f"update/grad/world_model.{name}", p.grad)
-        norm = original_clip(params, max_norm, *a, **kw)
-        rec.put("update/grad_norm", norm.reshape(1))
-        return norm
-
-    torch.nn.utils.clip_grad_norm_ = clip
     logger = Scalars()
     draws.start("update")
-    call_update(wm, agent_name, tb, logger)
+    with recorded_clip(torch, rec, wm, "update", "world_model"):
+        call_update(wm, agent_name, tb, logger)
     draws.phase = None
-    torch.nn.utils.clip_grad_norm_ = original_clip
     for h in hooks:
         h.remove()
     for u in undo:
@@ -538,21 +523,9 @@ def record_actor_critic(torch, ac, policy_mod, imagined, rec):
     critic = []
     hook = ac.critic.register_forward_hook(lambda m, i, o: critic.append(o.detach()))
     rec.put("actor_critic/normaliser_before", np.array([ac.lowerbound_ema.scalar, ac.upperbound_ema.scalar], np.float32))
-    original_clip = torch.nn.utils.clip_grad_norm_
-
-    def clip(params, max_norm, *a, **kw):
-        params = list(params)
-        for name, p in ac.named_parameters():
-            if p.grad is not None:
-                rec.put(f"actor_critic/grad/actor_critic.{name}", p.grad)
-        norm = original_clip(params, max_norm, *a, **kw)
-        rec.put("actor_critic/grad_norm", norm.reshape(1))
-        return norm
-
-    torch.nn.utils.clip_grad_norm_ = clip
     logger = Scalars()
-    ac.update(latent, act, log_prob, reward, termination, logger=logger)
-    torch.nn.utils.clip_grad_norm_ = original_clip
+    with recorded_clip(torch, rec, ac, "actor_critic", "actor_critic"):
+        ac.update(latent, act, log_prob, reward, termination, logger=logger)
     policy_mod.calc_lambda_return = original_lambda
     hook.remove()
     for u in undo:
@@ -622,14 +595,7 @@ def reference_commit(src: Path) -> str:
 def main():
     args = parse_args()
     sys.path.insert(0, str(args.reference_src.resolve()))
-    if "tqdm" not in sys.modules:
-        try:
-            import tqdm  # noqa: F401
-        except ImportError:
-            stub = types.ModuleType("tqdm")
-            stub.tqdm = lambda it=None, *a, **k: it
-            stub.__spec__ = importlib.machinery.ModuleSpec("tqdm", None)
-            sys.modules["tqdm"] = stub
+    stub_tqdm()
     warnings.filterwarnings("ignore", message=r".*GradScaler.*")
     warnings.filterwarnings("ignore", message=r".*autocast.*")
     warnings.filterwarnings("ignore", category=FutureWarning)

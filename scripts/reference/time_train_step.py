@@ -70,16 +70,16 @@ import argparse
 import ast
 import collections
 import functools
-import importlib.machinery
+import importlib
 import random
 import statistics
 import sys
 import time
-import types
 import warnings
 from pathlib import Path
 
 import numpy as np
+from reference_cpu import fp32, run_on_cpu, stub_tqdm
 
 # octorm's bench cases (src/train/bench.rs): modules, K, batch_size, imagine_batch_size.
 CASES = {
@@ -160,31 +160,6 @@ def cpu_model():
     import platform
 
     return platform.processor() or "unknown"
-
-
-def run_on_cpu(torch):
-    """Puts the reference's hard-coded CUDA tensors on the CPU (see the module doc)."""
-
-    def cpu_device(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            device = kwargs.get("device")
-            if device is not None and torch.device(device).type == "cuda":
-                kwargs["device"] = "cpu"
-            return fn(*args, **kwargs)
-
-        return wrapper
-
-    torch.zeros = cpu_device(torch.zeros)
-    torch.empty = cpu_device(torch.empty)
-    torch.Tensor.cuda = lambda self, *args, **kwargs: self
-
-
-def fp32(torch, module):
-    """Mixed precision off: the reference checks these attributes at every call."""
-    module.use_amp = False
-    module.amp_tensor_dtype = torch.float32
-    module.scaler = torch.amp.GradScaler("cpu", enabled=False)
 
 
 class DiscardLogger:
@@ -348,15 +323,7 @@ def main():
     args = parse_args()
     src = args.reference_src.resolve()
     sys.path.insert(0, str(src))
-    try:
-        import tqdm  # noqa: F401  (the reference's agent.py imports it)
-    except ImportError:
-        stub = types.ModuleType("tqdm")
-        stub.tqdm = lambda it=None, *a, **k: it
-        # torch 2.16 probes optional modules with importlib.util.find_spec, which raises on a
-        # module in sys.modules whose __spec__ is None ("tqdm.__spec__ is None").
-        stub.__spec__ = importlib.machinery.ModuleSpec("tqdm", None)
-        sys.modules["tqdm"] = stub
+    stub_tqdm()
     # Its constructors build CUDA GradScalers, which warn (deprecated; no CUDA) before fp32() replaces them.
     warnings.filterwarnings("ignore", message=r".*GradScaler.*")
     import torch
