@@ -143,7 +143,12 @@ fn sample_one_hot<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
     let shape = log_probs.shape();
     let classes = shape[D - 1];
     let rows = shape.num_elements() / classes;
-    if let Some(uniforms) = super::draws::take(rows, "a latent sample") {
+    // Draws given from outside (the parity tests) replace the generator's, nothing else.
+    let given = super::draws::take(rows, "a latent sample");
+    if !on_flex_f32(&log_probs) {
+        let Some(uniforms) = given else {
+            return burn_one_hot(log_probs.exp(), rows, classes).reshape(shape);
+        };
         let device = log_probs.device();
         let probs = log_probs
             .exp()
@@ -161,14 +166,14 @@ fn sample_one_hot<const D: usize>(log_probs: Tensor<D>) -> Tensor<D> {
         return Tensor::<2>::from_data(TensorData::new(onehot, [rows, classes]), &device)
             .reshape(shape);
     }
-    if !on_flex_f32(&log_probs) {
-        return burn_one_hot(log_probs.exp(), rows, classes).reshape(shape);
-    }
-    let uniform = Tensor::<2>::random(
-        [rows, 1],
-        Distribution::Uniform(0.0, 1.0),
-        &log_probs.device(),
-    );
+    let uniform = match given {
+        Some(u) => Tensor::<2>::from_data(TensorData::new(u, [rows, 1]), &log_probs.device()),
+        None => Tensor::<2>::random(
+            [rows, 1],
+            Distribution::Uniform(0.0, 1.0),
+            &log_probs.device(),
+        ),
+    };
     let onehot = Tensor::<2>::from_dispatch(<Dispatch as FusedCategorical>::categorical_one_hot(
         log_probs.reshape([rows, classes]).into_dispatch(),
         uniform.into_dispatch(),
