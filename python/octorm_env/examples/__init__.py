@@ -1,0 +1,1 @@
+"""Example environments served by ``octorm_env`` (``catch``: octorm's toy game)."""
