@@ -1,7 +1,8 @@
 //! Environments: a small [`Env`] trait ([`interface`]) and its adapters: Atari through ALE
-//! ([`atari`], with the `atari` feature), the toy catch game ([`catch`]) and Hollow Knight over
-//! TCP ([`hollow_knight`]); [`make`] builds the one a config names. Beside them: [`frame`],
-//! frame resizing, the known Atari games and their reference scores ([`games`]), and
+//! ([`atari`], with the `atari` feature), the toy catch game ([`catch`]), Hollow Knight over
+//! TCP ([`hollow_knight`]) and any game behind a game server over TCP ([`remote`], the game
+//! protocol); the two TCP ones share their framing ([`wire`]) and connection handling
+//! ([`link`]). [`make`] builds the one a config names. Beside them: [`frame`], frame resizing, the known Atari games and their reference scores ([`games`]), and
 //! [`probe`], the random-action run behind `octorm env`.
 //!
 //! `terminated`, `truncated` and `life_lost` are three different facts and stay separate here;
@@ -14,8 +15,11 @@ pub mod frame;
 pub mod games;
 pub mod hollow_knight;
 pub mod interface;
+pub mod link;
 pub mod probe;
+pub mod remote;
 mod resize;
+pub mod wire;
 
 pub use frame::Frame;
 pub use interface::{Action, ActionSpace, Env, EnvError, Observation, Step};
@@ -32,5 +36,6 @@ pub fn make(config: &EnvSection) -> Result<Box<dyn Env>, EnvError> {
         EnvKind::Atari => Err(EnvError::NoAtari(config.game.clone())),
         EnvKind::Catch => Ok(Box::new(catch::CatchEnv::new(&config.catch))),
         EnvKind::HollowKnight => Ok(Box::new(hollow_knight::HollowKnightEnv::new(config)?)),
+        EnvKind::Remote => Ok(Box::new(remote::RemoteEnv::new(config)?)),
     }
 }

@@ -49,58 +49,15 @@ pub use error::HollowKnightError;
 
 use super::frame::Frame;
 use super::interface::{Action, ActionSpace, Env, EnvError, Observation, Step};
+use super::link::{self, Backoff, Link, connect_retrying};
 use crate::config::EnvSection;
 use protocol::{GameConfig, Message, ProtocolError};
 use reward::{RewardTerms, Scorer};
-use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::time::{Duration, Instant};
+use std::net::TcpStream;
+use std::time::Duration;
 
 /// The keys, in bit order.
 pub const KEYS: [&str; 8] = ["W", "A", "S", "D", "J", "K", "L", "I"];
-/// The longest wait between two connection attempts.
-const MAX_BACKOFF: Duration = Duration::from_secs(30);
-/// How often a trainer waiting for the bridge says so.
-const WAIT_NOTICE: Duration = Duration::from_secs(5);
-
-/// Connection and retry settings, from the config.
-#[derive(Debug, Clone)]
-struct Link {
-    address: String,
-    token: String,
-    connect_timeout: Duration,
-    step_timeout: Duration,
-    reset_timeout: Duration,
-    retries: u32,
-    backoff: Duration,
-    retry_for: Duration,
-}
-
-/// Seconds from the config as a duration; out-of-range values (a config that skipped
-/// validation) become 1 ms or a year, so no deadline arithmetic overflows.
-fn secs(s: f64) -> Duration {
-    let s = if s.is_finite() { s } else { 3.0e7 };
-    Duration::from_secs_f64(s.clamp(0.001, 3.0e7))
-}
-
-/// Resolves the token: `env.token`, else the contents of `env.token_file`, else none (empty).
-fn token(config: &EnvSection) -> Result<String, HollowKnightError> {
-    if let Some(t) = &config.token {
-        return Ok(t.clone());
-    }
-    let Some(path) = &config.token_file else {
-        return Ok(String::new());
-    };
-    let text = std::fs::read_to_string(path).map_err(|source| HollowKnightError::TokenFile {
-        path: path.clone(),
-        source,
-    })?;
-    let t = text.trim();
-    if t.is_empty() {
-        return Err(HollowKnightError::EmptyTokenFile(path.clone()));
-    }
-    Ok(t.to_string())
-}
-
 /// The trainer side of a Hollow Knight fight.
 pub struct HollowKnightEnv {
     config: EnvSection,
@@ -119,78 +76,14 @@ pub struct HollowKnightEnv {
     notes_taken: usize,
 }
 
-/// Counts retries against the attempt and time limits and sleeps between them.
-struct Backoff {
-    retries: u32,
-    limit: u32,
-    started: Instant,
-    retry_for: Duration,
-    delay: Duration,
-}
-
-impl Backoff {
-    fn new(link: &Link) -> Self {
-        Self {
-            retries: 0,
-            limit: link.retries,
-            started: Instant::now(),
-            retry_for: link.retry_for,
-            delay: link.backoff,
-        }
-    }
-
-    /// Waits before the next retry, saying so every [`WAIT_NOTICE`] (`why`: the last attempt's
-    /// error); `false` when the limits allow none.
-    fn wait(&mut self, address: &str, why: &dyn std::fmt::Display) -> bool {
-        let left = self.retry_for.saturating_sub(self.started.elapsed());
-        if self.retries >= self.limit || left.is_zero() {
-            return false;
-        }
-        self.retries += 1;
-        let until = Instant::now() + self.delay.min(left);
-        tracing::warn!(
-            "waiting for the Hollow Knight bridge at {address} (attempt {} failed: {why}); trying again for up to {:.0} s more",
-            self.retries,
-            left.as_secs_f64()
-        );
-        loop {
-            let rest = until.saturating_duration_since(Instant::now());
-            if rest.is_zero() {
-                break;
-            }
-            std::thread::sleep(rest.min(WAIT_NOTICE));
-            if Instant::now() < until {
-                tracing::warn!(
-                    "still waiting for the Hollow Knight bridge at {address} ({:.0} s so far)",
-                    self.started.elapsed().as_secs_f64()
-                );
-            }
-        }
-        self.delay = (self.delay * 2).min(MAX_BACKOFF);
-        true
-    }
-
-    fn attempts(&self) -> u32 {
-        self.retries + 1
-    }
-}
-
 impl HollowKnightEnv {
     /// Connects to the bridge at `config.address` (retrying as the config allows) and learns
     /// the game's frame size, key map and boss.
     pub fn new(config: &EnvSection) -> Result<Self, EnvError> {
-        let link = Link {
-            address: config.address.clone(),
-            token: token(config)?,
-            connect_timeout: secs(config.connect_timeout_secs),
-            step_timeout: secs(config.step_timeout_secs),
-            reset_timeout: secs(config.reset_timeout_secs),
-            retries: config.reconnect_attempts,
-            backoff: secs(config.reconnect_backoff_secs),
-            retry_for: secs(config.reconnect_max_secs),
-        };
+        let link = Link::from_config(config, PEER).map_err(HollowKnightError::from)?;
         let mut backoff = Backoff::new(&link);
-        let (stream, welcome) = connect_retrying(&link, &mut backoff)?;
+        let (stream, welcome) = connect_retrying(&link, &mut backoff, &handshake(&link.token))
+            .map_err(HollowKnightError::from)?;
         let game = welcome.game;
         if game.keys.len() != KEYS.len() {
             return Err(HollowKnightError::Incompatible {
@@ -274,16 +167,7 @@ impl HollowKnightEnv {
     }
 
     fn drop_connection(&mut self, why: &str) {
-        if let Some(mut s) = self.stream.take() {
-            let _ = s.set_write_timeout(Some(Duration::from_millis(200)));
-            let _ = protocol::write_message(
-                &mut s,
-                &Message::Bye(protocol::Bye {
-                    reason: why.to_string(),
-                }),
-            );
-            let _ = s.shutdown(std::net::Shutdown::Both);
-        }
+        link::close(&mut self.stream, why);
     }
 
     /// Sends `msg` and waits up to `timeout` for the Observation that answers it.
@@ -340,7 +224,8 @@ impl HollowKnightEnv {
 
     /// Connects again after a drop, checking the bridge still runs the same game.
     fn reconnect(&mut self, backoff: &mut Backoff) -> Result<(), HollowKnightError> {
-        let (stream, welcome) = connect_retrying(&self.link, backoff)?;
+        let (stream, welcome) =
+            connect_retrying(&self.link, backoff, &handshake(&self.link.token))?;
         let (old, new) = (&self.game, &welcome.game);
         if (new.width, new.height, new.keys.len()) != (old.width, old.height, old.keys.len()) {
             return Err(HollowKnightError::Incompatible {
@@ -366,79 +251,17 @@ impl HollowKnightEnv {
     }
 }
 
-fn resolve(address: &str) -> Result<Vec<SocketAddr>, HollowKnightError> {
-    let err = |detail: String| HollowKnightError::Address {
-        address: address.to_string(),
-        detail,
-    };
-    let addrs: Vec<SocketAddr> = address
-        .to_socket_addrs()
-        .map_err(|e| err(e.to_string()))?
-        .collect();
-    if addrs.is_empty() {
-        return Err(err("no addresses".into()));
-    }
-    Ok(addrs)
-}
+/// Who a Hollow Knight trainer talks to, for messages.
+const PEER: &str = "the Hollow Knight bridge";
 
-/// One connection attempt: TCP connect and handshake.
-fn connect_once(link: &Link) -> Result<(TcpStream, protocol::Welcome), ProtocolError> {
-    let addrs = resolve(&link.address).map_err(|e| {
-        ProtocolError::Io(std::io::Error::new(
-            std::io::ErrorKind::NotFound,
-            e.to_string(),
-        ))
-    })?;
-    let mut last = None;
-    for addr in addrs {
-        match TcpStream::connect_timeout(&addr, link.connect_timeout) {
-            Ok(s) => {
-                let _ = s.set_nodelay(true);
-                let client = concat!("octorm ", env!("CARGO_PKG_VERSION"));
-                // Heartbeats or a trickled Welcome do not stretch the handshake.
-                let mut io = protocol::Deadline::new(
-                    &s,
-                    link.connect_timeout,
-                    format!("the handshake with the bridge at {addr} (env.connect_timeout_secs)"),
-                );
-                let welcome = protocol::client_handshake(&mut io, &link.token, client)?;
-                return Ok((s, welcome));
-            }
-            Err(e) => last = Some(e),
-        }
-    }
-    Err(ProtocolError::Io(last.unwrap_or_else(|| {
-        std::io::Error::new(std::io::ErrorKind::NotFound, "no address")
-    })))
-}
+/// Who this trainer says it is in its Hello.
+const CLIENT: &str = concat!("octorm ", env!("CARGO_PKG_VERSION"));
 
-/// Connects, retrying with backoff; a refusal of the version or token ends it at once.
-fn connect_retrying(
-    link: &Link,
-    backoff: &mut Backoff,
-) -> Result<(TcpStream, protocol::Welcome), HollowKnightError> {
-    resolve(&link.address)?;
-    loop {
-        match connect_once(link) {
-            Ok(ok) => return Ok(ok),
-            Err(e) if e.is_refusal() => {
-                return Err(HollowKnightError::Refused {
-                    address: link.address.clone(),
-                    source: e,
-                });
-            }
-            Err(e) => {
-                if !backoff.wait(&link.address, &e) {
-                    return Err(HollowKnightError::Unreachable {
-                        address: link.address.clone(),
-                        attempts: backoff.attempts(),
-                        seconds: backoff.started.elapsed().as_secs_f64(),
-                        last: e.to_string(),
-                    });
-                }
-            }
-        }
-    }
+/// The Hollow Knight handshake with `token`.
+fn handshake(
+    token: &str,
+) -> impl Fn(&mut protocol::Deadline<'_>) -> Result<protocol::Welcome, ProtocolError> + '_ {
+    move |io| protocol::client_handshake(io, token, CLIENT)
 }
 
 impl Env for HollowKnightEnv {
@@ -485,13 +308,7 @@ impl Env for HollowKnightEnv {
                     self.drop_connection(&why);
                     self.note(format!("{why}; reconnecting to {}", self.link.address));
                     if !backoff.wait(&self.link.address, &e) {
-                        return Err(HollowKnightError::Unreachable {
-                            address: self.link.address.clone(),
-                            attempts: backoff.attempts(),
-                            seconds: backoff.started.elapsed().as_secs_f64(),
-                            last: e.to_string(),
-                        }
-                        .into());
+                        return Err(HollowKnightError::from(backoff.gave_up(&self.link, &e)).into());
                     }
                 }
             }
