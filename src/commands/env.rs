@@ -61,7 +61,9 @@ pub fn run(args: EnvArgs) -> anyhow::Result<ExitCode> {
             " ({:.0} raw frames/s)",
             steps_per_s * f64::from(cfg.frame_skip)
         ),
-        config::EnvKind::Catch | config::EnvKind::HollowKnight => String::new(),
+        config::EnvKind::Catch | config::EnvKind::HollowKnight | config::EnvKind::Remote => {
+            String::new()
+        }
     };
     println!(
         "ran {} steps in {secs:.3} s: {steps_per_s:.0} steps/s{raw}, {side}x{side} resize included",

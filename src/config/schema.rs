@@ -50,6 +50,9 @@ pub enum EnvKind {
     /// Hollow Knight boss fights (docs/method.md section 7), played over TCP through the game-side
     /// bridge (`docs/hollow-knight-protocol.md`).
     HollowKnight,
+    /// Any game behind a game server (`python/octorm_env` for Gymnasium environments), over
+    /// TCP with the game protocol (`docs/game-protocol.md`).
+    Remote,
 }
 
 /// `[env]`: the environment and its protocol.
@@ -111,6 +114,8 @@ pub struct EnvSection {
     pub reconnect_max_secs: f64,
     /// Settings of the toy game, used when `kind = "catch"`.
     pub catch: CatchSection,
+    /// `kind = "remote"`: what the game server must declare.
+    pub remote: RemoteSection,
 }
 
 impl Default for EnvSection {
@@ -140,8 +145,24 @@ impl Default for EnvSection {
             reconnect_backoff_secs: 0.5,
             reconnect_max_secs: 120.0,
             catch: CatchSection::default(),
+            remote: RemoteSection::default(),
         }
     }
+}
+
+/// `[env.remote]`: what a game server's Welcome must declare (`env.kind = "remote"`); a
+/// setting left out accepts whatever the server declares. The connection itself is
+/// `env.address`, `env.token` and the timeouts, as for Hollow Knight.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RemoteSection {
+    /// `"discrete"`, `"multi_binary"` or `"multi_discrete"`.
+    pub action_space: Option<String>,
+    /// Actions (discrete), keys (multi-binary) or combinations (multi-discrete).
+    pub actions: Option<u64>,
+    /// Frame size in pixels.
+    pub width: Option<u32>,
+    pub height: Option<u32>,
 }
 
 /// `[env.catch]`: the toy game. A ball a few pixels wide falls from the top; the paddle at the

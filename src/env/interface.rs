@@ -3,6 +3,7 @@
 
 use super::frame::Frame;
 use super::hollow_knight::error::HollowKnightError;
+use super::remote::RemoteError;
 
 /// What an agent may do each step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -137,4 +138,6 @@ pub enum EnvError {
     State(String),
     #[error(transparent)]
     HollowKnight(#[from] HollowKnightError),
+    #[error(transparent)]
+    Remote(#[from] RemoteError),
 }

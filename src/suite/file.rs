@@ -524,6 +524,7 @@ fn game_name(config: &config::Config) -> String {
         EnvKind::Catch => "catch".into(),
         EnvKind::HollowKnight if !config.env.boss.is_empty() => config.env.boss.clone(),
         EnvKind::HollowKnight => "hollow_knight".into(),
+        EnvKind::Remote => "remote".into(),
     }
 }
 

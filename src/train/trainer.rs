@@ -85,8 +85,13 @@ pub fn train(
         // step's own seed: a run resumed at any step draws what the uncut run drew.
         opts.device
             .seed(session::device_seed(t.seed, run.meta.env_steps));
-        // Act and store the step.
-        let warm = run.act_and_store()?;
+        // Act and store the step. An environment that fails for good (a game server gone for
+        // longer than the reconnect settings allow) still gets a checkpoint of every step
+        // stored before it, so the run resumes where it stopped.
+        let warm = match run.act_and_store() {
+            Ok(warm) => warm,
+            Err(e) => return Err(run.stop_after(e)),
+        };
         // The train steps the ratio owes (update the world model, imagine, update the
         // actor-critic), each with its metrics line where one is due.
         run.train_due(warm)?;
@@ -572,6 +577,38 @@ impl<'a> Trainer<'a> {
             last_checkpoint: Some(final_ckpt),
             interrupted,
         })
+    }
+
+    /// Checkpoints what the run has (unless the last checkpoint is of this very step) after
+    /// `e` stopped it, and returns `e` with where to resume.
+    fn stop_after(mut self, e: anyhow::Error) -> anyhow::Error {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+        let step = self.meta.env_steps;
+        let saved = match (&self.last_ckpt, self.saved_at) {
+            (Some(p), Some(at)) if at == step => Ok(p.clone()),
+            _ => {
+                let session = self.snapshot();
+                self.write_checkpoint(&session)
+            }
+        };
+        let said = match saved {
+            Ok(p) => format!(
+                "stopped at step {step}; checkpoint {} holds every step stored so far (resume with `octorm train --resume {}`)",
+                p.display(),
+                self.run_path.display()
+            ),
+            Err(ce) => format!(
+                "stopped at step {step}; its checkpoint could not be written ({ce:#}){}",
+                match &self.last_ckpt {
+                    Some(p) => format!(", the last good one is {}", p.display()),
+                    None => String::new(),
+                }
+            ),
+        };
+        self.rd.log(&format!("{said}: {e:#}"));
+        e.context(said)
     }
 
     /// Brings the record's RNG and normaliser up to date and captures the session, for a

@@ -7,7 +7,14 @@ pub(super) fn validate_env(v: &mut Checker, e: &EnvSection) {
     match e.kind {
         EnvKind::Atari => validate_atari(v, e),
         EnvKind::Catch => validate_catch(v, &e.catch),
-        EnvKind::HollowKnight => validate_hollow_knight(v, e),
+        EnvKind::HollowKnight => {
+            validate_link(v, e);
+            validate_hollow_knight(v, e);
+        }
+        EnvKind::Remote => {
+            validate_link(v, e);
+            validate_remote(v, e);
+        }
     }
     v.in_range(
         "env.repeat_action_probability",
@@ -92,7 +99,8 @@ fn validate_catch(v: &mut Checker, k: &CatchSection) {
     );
 }
 
-fn validate_hollow_knight(v: &mut Checker, e: &EnvSection) {
+/// The connection settings Hollow Knight and remote games share.
+fn validate_link(v: &mut Checker, e: &EnvSection) {
     let port_ok = e
         .address
         .rsplit_once(':')
@@ -108,15 +116,44 @@ fn validate_hollow_knight(v: &mut Checker, e: &EnvSection) {
         "env.token_file",
         || "set either env.token or env.token_file, not both".to_string(),
     );
+    v.positive("env.connect_timeout_secs", e.connect_timeout_secs);
+    v.positive("env.step_timeout_secs", e.step_timeout_secs);
+    v.positive("env.reset_timeout_secs", e.reset_timeout_secs);
+    v.non_negative("env.reconnect_backoff_secs", e.reconnect_backoff_secs);
+    v.non_negative("env.reconnect_max_secs", e.reconnect_max_secs);
+}
+
+fn validate_hollow_knight(v: &mut Checker, e: &EnvSection) {
     v.positive("env.nail_damage", e.nail_damage);
     v.non_negative("env.minor_enemy_weight", e.minor_enemy_weight);
     v.non_negative("env.heal_reward", e.heal_reward);
     v.check(!e.hub_scene.trim().is_empty(), "env.hub_scene", || {
         "must name a scene (the reference: `GG_Workshop`)".to_string()
     });
-    v.positive("env.connect_timeout_secs", e.connect_timeout_secs);
-    v.positive("env.step_timeout_secs", e.step_timeout_secs);
-    v.positive("env.reset_timeout_secs", e.reset_timeout_secs);
-    v.non_negative("env.reconnect_backoff_secs", e.reconnect_backoff_secs);
-    v.non_negative("env.reconnect_max_secs", e.reconnect_max_secs);
+}
+
+fn validate_remote(v: &mut Checker, e: &EnvSection) {
+    let r = &e.remote;
+    if let Some(space) = &r.action_space {
+        v.check(
+            ["discrete", "multi_binary", "multi_discrete"].contains(&space.as_str()),
+            "env.remote.action_space",
+            || format!("must be `discrete`, `multi_binary` or `multi_discrete` (got `{space}`)"),
+        );
+    }
+    if let Some(n) = r.actions {
+        v.check(n >= 1, "env.remote.actions", || {
+            "must be at least 1".to_string()
+        });
+    }
+    for (key, side) in [
+        ("env.remote.width", r.width),
+        ("env.remote.height", r.height),
+    ] {
+        if let Some(side) = side {
+            v.check((1..=16_384).contains(&side), key, || {
+                format!("must be 1..=16384 pixels (got {side})")
+            });
+        }
+    }
 }
