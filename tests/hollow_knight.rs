@@ -1247,7 +1247,8 @@ fn stalling_bridges_meet_a_deadline_however_their_bytes_arrive() {
             "{behaviour}: {took:?}: {text}"
         );
         assert!(
-            text.contains("the handshake with the bridge") && text.contains("longer than 1.0 s"),
+            text.contains("the handshake with the Hollow Knight bridge")
+                && text.contains("longer than 1.0 s"),
             "{behaviour}: {text}"
         );
         server.join().unwrap();

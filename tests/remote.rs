@@ -322,7 +322,8 @@ fn the_two_protocols_refuse_each_other_by_name_without_retrying() {
 #[test]
 fn bad_observations_truncate_the_episode_and_the_next_reset_reconnects() {
     let game = info(discrete(3), true);
-    let bad: Vec<(&str, Box<dyn Fn(&mut TcpStream) + Send>)> = vec![
+    type Answer = Box<dyn Fn(&mut TcpStream) + Send>;
+    let bad: Vec<(&str, Answer)> = vec![
         (
             "frame 4x6, but the Welcome declared 8x6",
             Box::new(|s: &mut TcpStream| {
@@ -579,7 +580,7 @@ fn corpus() -> Vec<Vec<u8>> {
 /// A random message: random bytes behind a plausible prefix, or a corpus message mutated the
 /// ways a broken or hostile peer mutates one.
 fn random_message(rng: &mut ChaCha8Rng, corpus: &[Vec<u8>], i: u32) -> Vec<u8> {
-    let mut buf = if i % 4 == 0 {
+    let mut buf = if i.is_multiple_of(4) {
         let n = rng.random_range(0..48);
         let mut b: Vec<u8> = (0..n).map(|_| rng.random()).collect();
         if rng.random_bool(0.5) && b.len() >= 5 {
@@ -590,7 +591,7 @@ fn random_message(rng: &mut ChaCha8Rng, corpus: &[Vec<u8>], i: u32) -> Vec<u8> {
     } else {
         corpus[rng.random_range(0..corpus.len())].clone()
     };
-    for _ in 0..rng.random_range(usize::from(i % 4 != 0)..=4) {
+    for _ in 0..rng.random_range(usize::from(!i.is_multiple_of(4))..=4) {
         if buf.is_empty() {
             buf.push(rng.random());
             continue;

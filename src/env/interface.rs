@@ -3,7 +3,7 @@
 
 use super::frame::Frame;
 use super::hollow_knight::error::HollowKnightError;
-use super::remote::RemoteError;
+use super::remote::error::RemoteError;
 
 /// What an agent may do each step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

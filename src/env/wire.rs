@@ -607,3 +607,109 @@ pub fn bye_frame(reason: &str) -> Vec<u8> {
     .expect("a Bye header serializes");
     frame_bytes(BYE_TAG, &header, &[])
 }
+
+/// The message set both protocols define the same way over their own `Hello`, `Welcome`,
+/// `Reset`, `Step` and `Observation` types (and the shared `Error`, `Heartbeat`, `Bye`): the
+/// `Message` enum with its tags and names, and `encode`, `decode`, `read_message`,
+/// `write_message` and `read_skipping_heartbeats`, over the protocol's own `decode_payload`.
+/// Expanded inside each protocol module, which keeps its plain functions as its API.
+macro_rules! protocol_messages {
+    () => {
+        /// One protocol message.
+        #[derive(Debug, Clone, PartialEq)]
+        pub enum Message {
+            Hello(Hello),
+            Welcome(Welcome),
+            Error(ErrorMessage),
+            Reset(Reset),
+            Step(Step),
+            Observation(Observation),
+            Heartbeat(Heartbeat),
+            Bye(Bye),
+        }
+
+        impl Message {
+            /// The message's tag byte (the same in both protocols).
+            pub fn tag(&self) -> u8 {
+                match self {
+                    Message::Hello(_) => 1,
+                    Message::Welcome(_) => 2,
+                    Message::Error(_) => 3,
+                    Message::Reset(_) => 4,
+                    Message::Step(_) => 5,
+                    Message::Observation(_) => 6,
+                    Message::Heartbeat(_) => 7,
+                    Message::Bye(_) => 8,
+                }
+            }
+
+            /// The message's name, for errors and logs.
+            pub fn kind(&self) -> &'static str {
+                $crate::env::wire::tag_name(self.tag()).unwrap_or("?")
+            }
+
+            fn header_json(&self) -> Vec<u8> {
+                let json = match self {
+                    Message::Hello(m) => serde_json::to_vec(m),
+                    Message::Welcome(m) => serde_json::to_vec(m),
+                    Message::Error(m) => serde_json::to_vec(m),
+                    Message::Reset(m) => serde_json::to_vec(m),
+                    Message::Step(m) => serde_json::to_vec(m),
+                    Message::Observation(m) => serde_json::to_vec(m),
+                    Message::Heartbeat(m) => serde_json::to_vec(m),
+                    Message::Bye(m) => serde_json::to_vec(m),
+                };
+                // Plain structs with string keys; a non-finite float becomes `null`, which
+                // the receiver rejects.
+                json.expect("protocol headers serialize to JSON")
+            }
+        }
+
+        /// The whole frame for `msg`: length prefix, tag, header length, header, blob. It may
+        /// be over the size limit; [`write_message`] refuses to send such a frame.
+        pub fn encode(msg: &Message) -> Vec<u8> {
+            let blob: &[u8] = match msg {
+                Message::Observation(o) => &o.frame,
+                _ => &[],
+            };
+            $crate::env::wire::frame_bytes(msg.tag(), &msg.header_json(), blob)
+        }
+
+        /// Decodes the first frame in `buf` (length prefix included); returns the message and
+        /// the bytes it used. A buffer that ends inside the frame is
+        /// [`ProtocolError::Truncated`].
+        pub fn decode(buf: &[u8]) -> Result<(Message, usize), ProtocolError> {
+            let (payload, used) = $crate::env::wire::payload_in(buf)?;
+            Ok((decode_payload(payload)?, used))
+        }
+
+        /// Reads one message. The stream ending before the first byte is
+        /// [`ProtocolError::Closed`]; ending inside a message is [`ProtocolError::Truncated`].
+        /// The length is checked before the payload is allocated.
+        pub fn read_message<R: std::io::Read>(r: &mut R) -> Result<Message, ProtocolError> {
+            decode_payload(&$crate::env::wire::read_payload(r)?)
+        }
+
+        /// Writes one message (and flushes). A message over the limit is refused before
+        /// anything is written.
+        pub fn write_message(
+            w: &mut impl std::io::Write,
+            msg: &Message,
+        ) -> Result<(), ProtocolError> {
+            $crate::env::wire::write_frame(w, &encode(msg))
+        }
+
+        /// Reads the next message that is not a [`Heartbeat`].
+        pub fn read_skipping_heartbeats(
+            r: &mut impl std::io::Read,
+        ) -> Result<Message, ProtocolError> {
+            loop {
+                match read_message(r)? {
+                    Message::Heartbeat(_) => continue,
+                    m => return Ok(m),
+                }
+            }
+        }
+    };
+}
+pub(crate) use protocol_messages;

@@ -140,65 +140,7 @@ pub struct Observation {
     pub frame: Vec<u8>,
 }
 
-/// One protocol message.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Message {
-    Hello(Hello),
-    Welcome(Welcome),
-    Error(ErrorMessage),
-    Reset(Reset),
-    Step(Step),
-    Observation(Observation),
-    Heartbeat(Heartbeat),
-    Bye(Bye),
-}
-
-impl Message {
-    /// The message's tag byte.
-    pub fn tag(&self) -> u8 {
-        match self {
-            Message::Hello(_) => 1,
-            Message::Welcome(_) => 2,
-            Message::Error(_) => 3,
-            Message::Reset(_) => 4,
-            Message::Step(_) => 5,
-            Message::Observation(_) => 6,
-            Message::Heartbeat(_) => 7,
-            Message::Bye(_) => 8,
-        }
-    }
-
-    /// The message's name, for errors and logs.
-    pub fn kind(&self) -> &'static str {
-        wire::tag_name(self.tag()).unwrap_or("?")
-    }
-}
-
-fn header_json(msg: &Message) -> Vec<u8> {
-    let json = match msg {
-        Message::Hello(m) => serde_json::to_vec(m),
-        Message::Welcome(m) => serde_json::to_vec(m),
-        Message::Error(m) => serde_json::to_vec(m),
-        Message::Reset(m) => serde_json::to_vec(m),
-        Message::Step(m) => serde_json::to_vec(m),
-        Message::Observation(m) => serde_json::to_vec(m),
-        Message::Heartbeat(m) => serde_json::to_vec(m),
-        Message::Bye(m) => serde_json::to_vec(m),
-    };
-    // Plain structs with string keys and finite numbers only (a non-finite fps becomes
-    // `null`, which the receiver rejects).
-    json.expect("protocol headers serialize to JSON")
-}
-
-/// The whole frame for `msg`: length prefix, tag, header length, header, blob. It may be over
-/// [`MAX_MESSAGE_BYTES`]; [`write_message`] refuses to send such a frame.
-pub fn encode(msg: &Message) -> Vec<u8> {
-    let blob: &[u8] = match msg {
-        Message::Observation(o) => &o.frame,
-        _ => &[],
-    };
-    wire::frame_bytes(msg.tag(), &header_json(msg), blob)
-}
+wire::protocol_messages!();
 
 /// Decodes one payload (the bytes after the length prefix).
 pub fn decode_payload(payload: &[u8]) -> Result<Message, ProtocolError> {
@@ -246,36 +188,6 @@ pub fn decode_payload(payload: &[u8]) -> Result<Message, ProtocolError> {
         _ => return Err(ProtocolError::UnknownTag(tag)),
     };
     Ok(msg)
-}
-
-/// Decodes the first frame in `buf` (length prefix included); returns the message and the
-/// bytes it used. A buffer that ends inside the frame is [`ProtocolError::Truncated`].
-pub fn decode(buf: &[u8]) -> Result<(Message, usize), ProtocolError> {
-    let (payload, used) = wire::payload_in(buf)?;
-    Ok((decode_payload(payload)?, used))
-}
-
-/// Reads one message. The stream ending before the first byte is [`ProtocolError::Closed`];
-/// ending inside a message is [`ProtocolError::Truncated`]. The length is checked before the
-/// payload is allocated.
-pub fn read_message<R: Read>(r: &mut R) -> Result<Message, ProtocolError> {
-    decode_payload(&wire::read_payload(r)?)
-}
-
-/// Writes one message (and flushes). A message over the limit is refused before anything is
-/// written.
-pub fn write_message(w: &mut impl Write, msg: &Message) -> Result<(), ProtocolError> {
-    wire::write_frame(w, &encode(msg))
-}
-
-/// Reads the next message that is not a [`Heartbeat`].
-pub fn read_skipping_heartbeats(r: &mut impl Read) -> Result<Message, ProtocolError> {
-    loop {
-        match read_message(r)? {
-            Message::Heartbeat(_) => continue,
-            m => return Ok(m),
-        }
-    }
 }
 
 /// The trainer's side of the handshake: sends `Hello`, returns the bridge's `Welcome`. A

@@ -28,11 +28,14 @@
 //! the config (or, on a reconnection, the first Welcome) stop at once: retrying cannot fix
 //! them.
 
+pub mod error;
 pub mod protocol;
+
+pub use error::RemoteError;
 
 use super::frame::Frame;
 use super::interface::{Action, ActionSpace, Env, EnvError, Observation, Step};
-use super::link::{self, Backoff, Link, LinkError, connect_retrying};
+use super::link::{self, Backoff, Link, connect_retrying};
 use super::wire::{self, ErrorCode};
 use crate::config::{EnvSection, RemoteSection};
 use protocol::{EnvInfo, Message, ProtocolError, SpaceSpec, WireAction};
@@ -43,39 +46,6 @@ use std::time::Duration;
 const PEER: &str = "the game server";
 /// Who this trainer says it is in its Hello.
 const CLIENT: &str = concat!("octorm ", env!("CARGO_PKG_VERSION"));
-
-/// What can stop the remote environment.
-#[derive(Debug, thiserror::Error)]
-pub enum RemoteError {
-    #[error(transparent)]
-    Link(#[from] LinkError),
-    #[error(
-        "the game server `{server}` at {address} declares a game that does not match the config: {}",
-        .differences.join("; ")
-    )]
-    Mismatch {
-        server: String,
-        address: String,
-        differences: Vec<String>,
-    },
-    #[error(
-        "the game server at {address} came back with another game: {}",
-        .differences.join("; ")
-    )]
-    Changed {
-        address: String,
-        differences: Vec<String>,
-    },
-    #[error(
-        "the game server at {address} failed {failures} times in a row without a good step between (env.reconnect_attempts = {allowed}); last: {last}"
-    )]
-    Failing {
-        address: String,
-        failures: u32,
-        allowed: u32,
-        last: String,
-    },
-}
 
 /// The trainer side of a game served over the game protocol.
 pub struct RemoteEnv {
