@@ -60,9 +60,36 @@ fn paper_case(
     }
 }
 
+/// A shipped config as it trains, with the built-in extractor's feature length for its
+/// objects and `actions` actions (the game's).
+fn shipped_case(
+    name: &'static str,
+    description: &'static str,
+    config: &str,
+    actions: usize,
+) -> TrainStepCase {
+    // Shipped configs and their annotation sets are embedded and loaded by the tests, so a
+    // failure here is a broken build, not bad input.
+    let config = crate::config::load(config, &[])
+        .unwrap_or_else(|e| panic!("the shipped config {config}: {e}"))
+        .config;
+    let obj_dim = crate::objects::build(&config.objects)
+        .unwrap_or_else(|e| panic!("the extractor of {name}: {e}"))
+        .map_or(0, |e| e.feature_dim());
+    TrainStepCase {
+        name,
+        description,
+        config,
+        obj_dim,
+        actions,
+    }
+}
+
 /// The known cases: the reference's "cpu" shape (world-model batch 16 x 32, imagination
 /// 4 x 128) for both modules, visual only and objects only, the paper's shape (32 x 32,
-/// 4 x 512), and a tiny one that runs in seconds (for tests).
+/// 4 x 512), the shipped CPU config for Boxing as it trains (`atari-cpu/boxing.toml`: the
+/// built-in extractor's 2 x 72 features, 18 actions), and a tiny one that runs in seconds
+/// (for tests).
 pub fn cases() -> Vec<TrainStepCase> {
     let mut small = paper_case("small", "a tiny model (test size)", Modules::Both, 2, 4, 8);
     let c = &mut small.config;
@@ -112,6 +139,12 @@ pub fn cases() -> Vec<TrainStepCase> {
             2,
             32,
             512,
+        ),
+        shipped_case(
+            "atari-cpu-boxing",
+            "atari-cpu/boxing.toml as it trains, objects only, built-in extractor",
+            "atari-cpu/boxing.toml",
+            18,
         ),
         small,
     ]

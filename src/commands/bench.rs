@@ -64,7 +64,7 @@ pub struct ExtractorBenchArgs {
 
 #[derive(Debug, Args)]
 pub struct TrainStepBenchArgs {
-    /// Cases: cpu-both-k2, cpu-visual, cpu-objects-k2, paper-both-k2, small, or all (every case
+    /// Cases: cpu-both-k2, cpu-visual, cpu-objects-k2, paper-both-k2, atari-cpu-boxing, small, or all (every case
     /// but small).
     #[arg(default_value = "cpu-both-k2")]
     pub cases: Vec<String>,
