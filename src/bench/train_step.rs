@@ -221,7 +221,9 @@ pub fn run_case(
     materialize_params(&agent.nets);
     let mut parts = Vec::new();
     if !policy_only {
-        (wm, parts) = time_schedule(case, wm, &mut agent, device, warmup, reps)?;
+        // On a worker of rayon's pool, as training runs (`train::train`).
+        let agent = &mut agent;
+        (wm, parts) = rayon::scope(move |_| time_schedule(case, wm, agent, device, warmup, reps))?;
     }
 
     // The policy's sample step as acting runs it: the acting context through the world model,

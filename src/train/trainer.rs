@@ -68,7 +68,20 @@ pub struct TrainSummary {
 
 /// Trains as the config says. Returns how the run ended; an error for a non-finite loss (with
 /// the last good checkpoint named) or any failure on the way.
+///
+/// The run goes on a worker of rayon's pool, so the kernels' parallel loops start there as
+/// local jobs. Called from outside the pool, each one was injected into it and waited for
+/// (a futex sleep and wake per op): 12 % of a one-core train step at `atari-cpu/boxing.toml`'s
+/// sizes, more on two cores (docs/performance.md, "Running inside the pool").
 pub fn train(
+    config: &Config,
+    resolved_toml: &str,
+    opts: &TrainOptions,
+) -> anyhow::Result<TrainSummary> {
+    rayon::scope(|_| train_here(config, resolved_toml, opts))
+}
+
+fn train_here(
     config: &Config,
     resolved_toml: &str,
     opts: &TrainOptions,
