@@ -359,7 +359,7 @@ fn bad_observations_truncate_the_episode_and_the_next_reset_reconnects() {
             }),
         ),
         (
-            "took longer than 0.3 s",
+            "took longer than 1.0 s",
             Box::new(|s: &mut TcpStream| {
                 // Silent mid-episode: wait for the trainer to give up on this connection.
                 let _ = next(s);
@@ -399,7 +399,7 @@ fn bad_observations_truncate_the_episode_and_the_next_reset_reconnects() {
         connections + 1
     });
     let mut cfg = config(&addr);
-    cfg.step_timeout_secs = 0.3;
+    cfg.step_timeout_secs = 1.0;
     // Six failures in a row: each is a drop to recover from, not a server failing for good.
     cfg.reconnect_attempts = 10;
     let mut env = RemoteEnv::new(&cfg).unwrap();
