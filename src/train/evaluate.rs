@@ -100,7 +100,17 @@ pub const PROGRESS_EVERY: u64 = 1000;
 /// Plays `settings.episodes` full episodes (a life loss goes on; game over or the time limit
 /// ends one), telling `report` how it goes. SIGINT or SIGTERM, where the caller installed
 /// [`crate::signals`], stops it at the next step.
+///
+/// It plays on a worker of rayon's pool, as training does (`train::train` says why).
 pub fn evaluate(
+    policy: &TrainedPolicy,
+    settings: &EvalSettings,
+    report: impl FnMut(EvalEvent) + Send,
+) -> anyhow::Result<EvalReport> {
+    rayon::scope(|_| evaluate_here(policy, settings, report))
+}
+
+fn evaluate_here(
     policy: &TrainedPolicy,
     settings: &EvalSettings,
     mut report: impl FnMut(EvalEvent),
