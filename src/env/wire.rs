@@ -611,7 +611,7 @@ pub fn bye_frame(reason: &str) -> Vec<u8> {
 /// The message set both protocols define the same way over their own `Hello`, `Welcome`,
 /// `Reset`, `Step` and `Observation` types (and the shared `Error`, `Heartbeat`, `Bye`): the
 /// `Message` enum with its tags and names, and `encode`, `decode`, `read_message`,
-/// `write_message` and `read_skipping_heartbeats`, over the protocol's own `decode_payload`.
+/// `write_message`, `request_observation` and `read_skipping_heartbeats`, over the protocol's own `decode_payload`.
 /// Expanded inside each protocol module, which keeps its plain functions as its API.
 macro_rules! protocol_messages {
     () => {
@@ -697,6 +697,41 @@ macro_rules! protocol_messages {
             msg: &Message,
         ) -> Result<(), ProtocolError> {
             $crate::env::wire::write_frame(w, &encode(msg))
+        }
+
+        /// Sends `msg` and reads its answer, the next Observation: Heartbeats are skipped, an
+        /// `Error` or a `Bye` from `peer` ("the bridge") is [`ProtocolError::Peer`], any other
+        /// message [`ProtocolError::Unexpected`]. `io` carries the exchange's deadline.
+        pub fn request_observation(
+            io: &mut (impl std::io::Read + std::io::Write),
+            msg: &Message,
+            peer: &str,
+        ) -> Result<Observation, ProtocolError> {
+            write_message(io, msg)?;
+            loop {
+                match read_message(io)? {
+                    Message::Heartbeat(_) => continue,
+                    Message::Observation(o) => return Ok(o),
+                    Message::Error(e) => {
+                        return Err(ProtocolError::Peer {
+                            code: e.code,
+                            message: e.message,
+                        });
+                    }
+                    Message::Bye(b) => {
+                        return Err(ProtocolError::Peer {
+                            code: $crate::env::wire::ErrorCode::Other,
+                            message: format!("{peer} said goodbye: {}", b.reason),
+                        });
+                    }
+                    other => {
+                        return Err(ProtocolError::Unexpected {
+                            got: other.kind(),
+                            expected: "Observation",
+                        });
+                    }
+                }
+            }
         }
 
         /// Reads the next message that is not a [`Heartbeat`].

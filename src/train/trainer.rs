@@ -556,13 +556,7 @@ impl<'a> Trainer<'a> {
         if let Some(b) = &self.bar {
             b.finish_and_clear();
         }
-        let session = self.snapshot();
-        let final_ckpt = match (&self.last_ckpt, self.saved_at) {
-            // Nothing has changed since the checkpoint of this very step.
-            (Some(p), Some(at)) if at == self.meta.env_steps => Ok(p.clone()),
-            _ => self.write_checkpoint(&session),
-        }
-        .with_context(|| {
+        let final_ckpt = self.checkpoint_now().with_context(|| {
             format!(
                 "the final checkpoint at step {} could not be written; {}",
                 self.meta.env_steps,
@@ -599,13 +593,7 @@ impl<'a> Trainer<'a> {
             b.finish_and_clear();
         }
         let step = self.meta.env_steps;
-        let saved = match (&self.last_ckpt, self.saved_at) {
-            (Some(p), Some(at)) if at == step => Ok(p.clone()),
-            _ => {
-                let session = self.snapshot();
-                self.write_checkpoint(&session)
-            }
-        };
+        let saved = self.checkpoint_now();
         let said = match saved {
             Ok(p) => format!(
                 "stopped at step {step}; checkpoint {} holds every step stored so far (resume with `octorm train --resume {}`)",
@@ -622,6 +610,18 @@ impl<'a> Trainer<'a> {
         };
         self.rd.log(&format!("{said}: {e:#}"));
         e.context(said)
+    }
+
+    /// A checkpoint of this very step: the last one where nothing has changed since, else a
+    /// new one.
+    fn checkpoint_now(&mut self) -> anyhow::Result<PathBuf> {
+        match (&self.last_ckpt, self.saved_at) {
+            (Some(p), Some(at)) if at == self.meta.env_steps => Ok(p.clone()),
+            _ => {
+                let session = self.snapshot();
+                self.write_checkpoint(&session)
+            }
+        }
     }
 
     /// Brings the record's RNG and normaliser up to date and captures the session, for a

@@ -184,42 +184,17 @@ impl HollowKnightEnv {
             timeout,
             format!("the bridge's Observation answering {}", msg.kind()),
         );
-        protocol::write_message(&mut io, msg)?;
-        loop {
-            match protocol::read_message(&mut io)? {
-                Message::Heartbeat(_) => continue,
-                Message::Observation(o) => {
-                    if (o.width, o.height) != (self.game.width, self.game.height) {
-                        return Err(ProtocolError::Invalid {
-                            kind: "Observation",
-                            detail: format!(
-                                "frame {}x{}, but the game was announced as {}x{}",
-                                o.width, o.height, self.game.width, self.game.height
-                            ),
-                        });
-                    }
-                    return Ok(o);
-                }
-                Message::Error(e) => {
-                    return Err(ProtocolError::Peer {
-                        code: e.code,
-                        message: e.message,
-                    });
-                }
-                Message::Bye(b) => {
-                    return Err(ProtocolError::Peer {
-                        code: protocol::ErrorCode::Other,
-                        message: format!("the bridge said goodbye: {}", b.reason),
-                    });
-                }
-                other => {
-                    return Err(ProtocolError::Unexpected {
-                        got: other.kind(),
-                        expected: "Observation",
-                    });
-                }
-            }
+        let o = protocol::request_observation(&mut io, msg, "the bridge")?;
+        if (o.width, o.height) != (self.game.width, self.game.height) {
+            return Err(ProtocolError::Invalid {
+                kind: "Observation",
+                detail: format!(
+                    "frame {}x{}, but the game was announced as {}x{}",
+                    o.width, o.height, self.game.width, self.game.height
+                ),
+            });
         }
+        Ok(o)
     }
 
     /// Connects again after a drop, checking the bridge still runs the same game.

@@ -80,6 +80,17 @@ fn action_space(spec: &SpaceSpec) -> ActionSpace {
     }
 }
 
+/// The components of multi-discrete combination `i`, the first component varying slowest.
+fn combination(nvec: &[u64], i: u64) -> Vec<u64> {
+    let mut rest = i;
+    let mut parts = vec![0; nvec.len()];
+    for (k, &n) in nvec.iter().enumerate().rev() {
+        parts[k] = rest % n;
+        rest /= n;
+    }
+    parts
+}
+
 /// Each way the declared game differs from what `[env.remote]` asks for.
 pub fn differences(game: &EnvInfo, want: &RemoteSection) -> Vec<String> {
     let mut out = Vec::new();
@@ -213,13 +224,7 @@ impl RemoteEnv {
             (SpaceSpec::MultiDiscrete { nvec, .. }, Action::Discrete(i))
                 if (*i as u64) < self.game.action_space.count() =>
             {
-                let mut rest = *i as u64;
-                let mut parts = vec![0; nvec.len()];
-                for (k, &n) in nvec.iter().enumerate().rev() {
-                    parts[k] = rest % n;
-                    rest /= n;
-                }
-                Some(WireAction::List(parts))
+                Some(WireAction::List(combination(nvec, *i as u64)))
             }
             _ => None,
         }
@@ -239,48 +244,23 @@ impl RemoteEnv {
             timeout,
             format!("the server's Observation answering {}", msg.kind()),
         );
-        protocol::write_message(&mut io, msg)?;
-        loop {
-            match protocol::read_message(&mut io)? {
-                Message::Heartbeat(_) => continue,
-                Message::Observation(o) => {
-                    if (o.width, o.height) != (self.game.width, self.game.height) {
-                        return Err(ProtocolError::Invalid {
-                            kind: "Observation",
-                            detail: format!(
-                                "frame {}x{}, but the Welcome declared {}x{}",
-                                o.width, o.height, self.game.width, self.game.height
-                            ),
-                        });
-                    }
-                    if self.game.lives && o.lives.is_none() {
-                        return Err(ProtocolError::Invalid {
-                            kind: "Observation",
-                            detail: "no `lives`, which the Welcome declared".into(),
-                        });
-                    }
-                    return Ok(o);
-                }
-                Message::Error(e) => {
-                    return Err(ProtocolError::Peer {
-                        code: e.code,
-                        message: e.message,
-                    });
-                }
-                Message::Bye(b) => {
-                    return Err(ProtocolError::Peer {
-                        code: ErrorCode::Other,
-                        message: format!("the server said goodbye: {}", b.reason),
-                    });
-                }
-                other => {
-                    return Err(ProtocolError::Unexpected {
-                        got: other.kind(),
-                        expected: "Observation",
-                    });
-                }
-            }
+        let o = protocol::request_observation(&mut io, msg, "the server")?;
+        if (o.width, o.height) != (self.game.width, self.game.height) {
+            return Err(ProtocolError::Invalid {
+                kind: "Observation",
+                detail: format!(
+                    "frame {}x{}, but the Welcome declared {}x{}",
+                    o.width, o.height, self.game.width, self.game.height
+                ),
+            });
         }
+        if self.game.lives && o.lives.is_none() {
+            return Err(ProtocolError::Invalid {
+                kind: "Observation",
+                detail: "no `lives`, which the Welcome declared".into(),
+            });
+        }
+        Ok(o)
     }
 
     /// Connects again after a drop, checking the server still serves the same game.
@@ -343,15 +323,11 @@ impl Env for RemoteEnv {
             }
             SpaceSpec::MultiDiscrete { nvec, names } => {
                 let names = given(names, nvec.len() as u64);
-                (0..self.game.action_space.count() as usize)
+                (0..self.game.action_space.count())
                     .map(|i| {
-                        let Some(WireAction::List(parts)) = self.wire_action(&Action::Discrete(i))
-                        else {
-                            unreachable!("every combination index fits the space")
-                        };
                         names
                             .iter()
-                            .zip(parts)
+                            .zip(combination(nvec, i))
                             .map(|(name, v)| format!("{name}={v}"))
                             .collect::<Vec<_>>()
                             .join(",")
